@@ -56,15 +56,17 @@ def run(quick: bool = False) -> dict:
 
     results = [carve.carve_frame(f, carver) for f in frames]  # compiles
     carve.carve_batch(batch, carver)
-    # Single frames and batches alternate, so that both see the same load on a shared machine.
+    # Rounds alternate a pass of single frames with a few batches, so that both see the same load on
+    # a shared machine while each runs in its steady state (a batch right after single frames runs
+    # 30-50 % slower, its kernels and buffers cold).
     single, single_cpu, batched, batched_cpu = [], [], [], []
-    for r in range(repeats):
-        for f in (frames[r % len(frames)], frames[(r + 1) % len(frames)]):
+    for r in range(max(2, repeats // 4)):
+        for f in frames:
             wall, cpu = time.perf_counter(), time.process_time()
             carve.carve_frame(f, carver)
             single.append(time.perf_counter() - wall)
             single_cpu.append(time.process_time() - cpu)
-        if r % 4 == 0:
+        for _ in range(3):
             wall, cpu = time.perf_counter(), time.process_time()
             carve.carve_batch(batch, carver)
             batched.append((time.perf_counter() - wall) / len(batch))

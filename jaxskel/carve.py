@@ -559,11 +559,19 @@ class Carver:
         Returns (grid: device array, or NumPy when a batch had to fall back; summary (..., 3) NumPy
         [occupied voxels, touches a side/top face, touches the bottom face]; overflow (...) NumPy).
         """
+        return self._finish(mode, sil, origin, *self._dispatch(mode, sil, sat, bounds, origin))
+
+    def _dispatch(self, mode, sil, sat, bounds, origin):
+        """Stages 2-4, queued on the device without waiting (JAX dispatches asynchronously)."""
         k = self._kernels[mode]
         vs, mv = self._scalars
         sub_bounds, sub_corner, sub_valid, n8 = k["blocks"](sat, bounds, self.cams, origin, vs, mv)
         occupied, flat, summary, n4 = k["voxels"](sil, sat, sub_bounds, sub_corner, sub_valid, self.cams, origin, vs, mv)
-        grid = k["write"](occupied, flat)
+        return k["write"](occupied, flat), summary, n8, n4
+
+    def _finish(self, mode, sil, origin, grid, summary, n8, n4):
+        """Waits for :meth:`_dispatch`'s result and carves densely the frames that overflowed."""
+        vs, mv = self._scalars
         overflow = (np.asarray(n8) > self.block_capacity) | (np.asarray(n4) > self.sub_capacity)
         if overflow.any():
             # Past the capacity: carve densely (the same answer, slower), a batch frame by frame.
@@ -785,7 +793,9 @@ def carve_batch(silhouettes: ArrayLike, carver: Carver, *, chunk: int = BATCH_CH
     if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
         raise InputError(f"carve_batch.chunk: expected a positive integer, got {chunk!r}")
     frames = _check_silhouettes(silhouettes, carver.rig, "silhouettes", batched=True, to_device=False)
-    results = []
+    # Every group is queued before the first result is read, so the host's work (dispatch, copies,
+    # results) overlaps the device's instead of waiting on it group by group.
+    queued = []
     for first in range(0, frames.shape[0], chunk):
         group = frames[first : first + chunk]
         n = group.shape[0]
@@ -794,7 +804,10 @@ def carve_batch(silhouettes: ArrayLike, carver: Carver, *, chunk: int = BATCH_CH
             group = xp.concatenate([group, xp.repeat(group[-1:], chunk - n, axis=0)])
         sil = jax.device_put(group)
         sat, bounds, origin, start, outside, any_set = _place(carver, "batched", sil)
-        grids, summary, overflow = carver._carve("batched", sil, sat, bounds, origin)
+        queued.append((n, sil, origin, start, outside, any_set, carver._dispatch("batched", sil, sat, bounds, origin)))
+    results = []
+    for n, sil, origin, start, outside, any_set, dispatched in queued:
+        grids, summary, overflow = carver._finish("batched", sil, origin, *dispatched)
         grids, start, outside, any_set = np.asarray(grids), np.asarray(start), np.asarray(outside), np.asarray(any_set)
         results += [_result(carver, grids[f], start[f], outside[f], any_set[f], summary[f], overflow[f]) for f in range(n)]
     return tuple(results)
