@@ -665,14 +665,15 @@ def _stage_one(graph, template, max_end_nodes, root_always_end, normalize_scale,
         return _cost_matrix(d, geo.count, rows, cost, cost_param, gamma), _null_costs(rows, cost, cost_param)
 
     costs, null = jax.vmap(one)(batch, factors)
-    # Back to slot order: row s of C is end node end_nodes[s] whatever the hypothesis.
+    # Back to slot order: row s of C is end node end_nodes[s] whatever the hypothesis. Infinite
+    # costs travel as NaN: a soft-DTW cost may be negative, so no negative sentinel will do.
     order_all = jnp.concatenate([order, order[:1]]) if normalize_scale else order
     costs = jnp.zeros_like(costs).at[jnp.arange(costs.shape[0])[:, None], order_all].set(costs)
     # One array for the host: C per hypothesis (and resized for the root), the null costs (raw, and
     # resized), count, all end nodes, validity, the scales, the end nodes, their depths, the
     # template's head distances, D, the hypotheses' orders.
     packed = jnp.concatenate([
-        jnp.where(jnp.isfinite(costs), costs, -1.0).ravel(), null[0], null[-1],
+        jnp.where(jnp.isfinite(costs), costs, jnp.nan).ravel(), null[0], null[-1],
         jnp.stack([geo.count, geo.num_end_nodes, geo.valid.astype(jnp.int32)]).astype(jnp.float32),
         scales.astype(jnp.float32), geo.end_nodes.astype(jnp.float32),
         jnp.where(geo.end_mask, geo.depth[jnp.maximum(geo.end_nodes, 0)], 0.0),
@@ -689,7 +690,7 @@ def _rescaled(matrix, count, rows, scale, cost, cost_param, gamma):
     """C (rows in ``matrix``'s order) and the null costs for the template resized by ``scale``."""
     rows = rows * scale
     costs = _cost_matrix(matrix, count, rows, cost, cost_param, gamma)
-    return jnp.concatenate([jnp.where(jnp.isfinite(costs), costs, -1.0).ravel(), _null_costs(rows, cost, cost_param)])
+    return jnp.concatenate([jnp.where(jnp.isfinite(costs), costs, jnp.nan).ravel(), _null_costs(rows, cost, cost_param)])
 
 
 _rescaled_jit = jax.jit(_rescaled, static_argnames=("cost",))
@@ -1231,7 +1232,7 @@ def label_graph(
     count, num_end, valid = int(count), int(num_end), int(valid)
     ends_h = ends_h.astype(np.int64)[:count]
     costs_all = costs_all.reshape(n_costs, n_slots, n_joints)[:, :count]
-    costs_all = np.where(costs_all < 0, np.inf, costs_all)
+    costs_all = np.where(np.isnan(costs_all), np.inf, costs_all)
     costs_all, costs_root = costs_all[:n_hyp], costs_all[-1]
     full_matrix = end_matrix.reshape(n_slots, n_slots)
     end_matrix = full_matrix[:count, :count]
@@ -1260,7 +1261,7 @@ def label_graph(
             options.cost, float(options.cost_param), gamma)), dtype=np.float64)
         rescaled = np.empty((n_slots, n_joints))
         rescaled[order] = packed[:n_slots * n_joints].reshape(n_slots, n_joints)
-        costs_h = np.where(rescaled[:count] < 0, np.inf, rescaled[:count])
+        costs_h = np.where(np.isnan(rescaled[:count]), np.inf, rescaled[:count])
         null_h = packed[n_slots * n_joints:]
         assigns[best], _ = _hungarian(costs_h, count, best if options.head_is_root else None)
     assign = assigns[best] if assigns else np.full(n_joints, -1, dtype=np.int64)

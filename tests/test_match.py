@@ -608,6 +608,27 @@ def test_labels_posed_body_graphs(seed):
     assert _five(match.label_graph(graph, match.template_descriptors(template))) == {j: truth[j] for j in END_JOINTS}
 
 
+def test_soft_dtw_labels_with_negative_costs():
+    """Soft-DTW costs may be negative (the soft minimum lies below every term); they must reach the
+    assignment as they are, not as 'no match' (infinite)."""
+    from jaxskel import match
+
+    template = adult_template()
+    graph, truth = body_graph(template, np.random.default_rng(201), jitter=0.003)
+    td = model_template_descriptors(template)
+    # gamma of 1 m puts each cell's soft minimum up to log(3) m below the hard one: the good matches
+    # (hard cost near 0) go negative.
+    labels = match.label_graph(graph, td, match.MatchOptions(gamma=1.0, reject_ratio=None))
+    assert np.all(np.isfinite(labels.cost_matrix)), labels.cost_matrix
+    assert np.all(labels.match_costs < 0), labels.match_costs
+    assert set(_five(labels).values()) == {truth[j] for j in END_JOINTS}
+    # small gamma: the hard DTW's labels, costs within gamma log(3) per cell of the hard costs
+    soft = match.label_graph(graph, td, match.MatchOptions(gamma=1e-4))
+    hard = match.label_graph(graph, td, match.MatchOptions())
+    assert _five(soft) == _five(hard) == {j: truth[j] for j in END_JOINTS}
+    np.testing.assert_allclose(soft.cost_matrix, hard.cost_matrix, atol=1e-4 * np.log(3) * 12 + 1e-4)
+
+
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
