@@ -36,7 +36,7 @@ Each method is scored on the same graphs: ``default`` (``MatchOptions()``, strai
 left/right post-processing) and ``previous`` (the defaults before they were chosen on these graphs).
 
 Run: ``python experiments/labelling_accuracy.py --step 100 --out FILE.json`` (about 200 frames,
-a few minutes on two cores). ``--prune-factor`` tries another pruning threshold (graph.prune_graph).
+a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (graph.prune_graph).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
     return {"joints_lr": own, "joints_any": either, "reachable": bool(np.all(reach)), "joints_reachable": reach}
 
 
-def run(step: int = 100, sequences=None, cmu_dir=None, prune_factor=None, progress: bool = True) -> dict:
+def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, carve, datasets, match, pipeline, render, scoop, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
@@ -99,9 +99,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune_factor=None, progre
     if sequences is None:
         sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
     options = pipeline.PipelineOptions()
-    prune = dataclasses.asdict(options.prune)
-    if prune_factor is not None:
-        prune["prune_factor"] = float(prune_factor)
+    prune = {**dataclasses.asdict(options.prune), **(prune or {})}
     methods = _methods()
     per_seq, frames_out = {}, []
     match_ms = {name: [] for name in methods}
@@ -219,17 +217,31 @@ def table(result: dict, method: str = "default") -> str:
     return "\n".join(lines)
 
 
+def _prune_overrides(items) -> dict:
+    from jaxskel.pipeline import PruneParams
+
+    fields = {f.name: f.type for f in dataclasses.fields(PruneParams)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--prune {item!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        out[key] = int(value) if fields[key] in (int, "int") else float(value)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=int, default=100, help="evaluate every STEP-th frame (default 100)")
     parser.add_argument("--sequences", nargs="*", help="sequence names (default: the Table 1 sequences present)")
     parser.add_argument("--cmu-dir", help="the CMU folder (default: jaxskel.datasets.cmu_dir())")
-    parser.add_argument("--prune-factor", type=float, help="prune_graph's prune_factor (default: the pipeline's)")
+    parser.add_argument("--prune", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes); repeatable")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
     if args.step < 1:
         parser.error("--step must be at least 1")
-    result = run(args.step, args.sequences, args.cmu_dir, args.prune_factor)
+    result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune))
     for method in result["total"]:
         print(f"\n{method} ({result['definition']['methods'][method]}), match median "
               f"{result['match_ms_median'][method]:.2f} ms/frame")
