@@ -90,9 +90,8 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
 
 def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
-    from jaxskel import batch, carve, datasets, match, pipeline, render, scoop, skeleton
+    from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
-    from jaxskel.graph import prune_graph
     from jaxskel.skeleton import END_JOINTS
 
     cmu_dir = Path(cmu_dir) if cmu_dir else datasets.cmu_dir()
@@ -100,6 +99,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
     options = pipeline.PipelineOptions()
     prune = {**dataclasses.asdict(options.prune), **(prune or {})}
+    options = dataclasses.replace(options, prune=pipeline.PruneParams(**prune))
     methods = _methods()
     per_seq, frames_out = {}, []
     match_ms = {name: [] for name in methods}
@@ -111,28 +111,23 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         rig = batch.sequence_rig(cfg, positions)
         template = skeleton.template_from_asf(skel)
         descriptors = {name: match.template_descriptors(template, **kw) for name, (_, kw) in methods.items()}
-        carver = carve.make_carver(rig, options.grid_shape, options.voxel_size, **dict(options.carve))
+        estimator = pipeline.PoseEstimator(rig, template, options)
         truth_all = skeleton.cmu_joints(positions, names)
         counts = {name: Counter() for name in methods}
         t_seq = time.perf_counter()
         for frame in range(0, positions.shape[0], step):
             truth = truth_all[frame]
-            carved = carve.carve_frame(render.render_silhouettes(rig, positions[frame], names), carver)
-            carve_status = pipeline.CARVE_STATUS[carved.status]
+            staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
+            carve_status = pipeline.CARVE_STATUS[staged.carved.status]
             record = {"sequence": seq, "frame": frame, "carve": carve_status}
-            graph = None
-            if carve_status != "empty":
-                scooped = scoop.scoop_skeleton(carved.occupancy, carved.grid, options.scoop)
-                if scooped.status != scoop.STATUS_EMPTY:
-                    graph = prune_graph(scooped.graph, **prune)
-            if graph is None or graph.n_nodes > options.max_nodes:
-                status = "empty" if graph is None else "too_many_nodes"
+            graph, padded = staged.graph, staged.padded
+            if padded is None:
+                status = staged.status
                 for name in methods:
                     counts[name].update(frames=1, **{f"status:{status}": 1})
                 record.update({name: {"status": status} for name in methods})
                 frames_out.append(record)
                 continue
-            padded = graph.to_padded(options.max_nodes)
             for name, (opts, _) in methods.items():
                 t0 = time.perf_counter()
                 labels = match.label_graph(padded, descriptors[name], opts)

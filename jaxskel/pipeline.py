@@ -119,6 +119,25 @@ class PoseEstimate:
         return self.status == "ok"
 
 
+@dataclasses.dataclass(frozen=True)
+class GraphEstimate:
+    """The estimator's chain stopped before matching (:meth:`PoseEstimator.skeletal_graph`).
+
+    ``carved``: the :class:`jaxskel.carve.CarveResult`; ``scooped``: the
+    :class:`jaxskel.scoop.ScoopResult` (None when the carve was empty); ``graph``: the pruned
+    :class:`jaxskel.graph.SkeletalGraph` (None without voxels); ``padded``: ``graph.to_padded(max_nodes)``
+    (None without a graph or when it has more than ``max_nodes`` nodes); ``status``: the pipeline's
+    name for what the frame shows so far (``ok``, ``empty``, ``outside_grid``, ``extra_volume``,
+    ``too_many_nodes``).
+    """
+
+    carved: carve.CarveResult
+    scooped: Any
+    graph: SkeletalGraph | None
+    padded: PaddedGraph | None
+    status: str
+
+
 class PoseEstimator:
     """The whole method for one rig and one subject template; compiled once, called per frame."""
 
@@ -157,6 +176,24 @@ class PoseEstimator:
             results.append(self._from_occupancy(frame, t0 - per_frame_s, t0))
         return results
 
+    def skeletal_graph(self, silhouettes) -> GraphEstimate:
+        """Carve, scoop and prune one frame ``(C, H, W)`` with this estimator's compiled stages and
+        parameters, without matching or fitting (for studies of the graph or of the labelling)."""
+        return self._graph(carve.carve_frame(silhouettes, self.carver))
+
+    def _graph(self, carved: carve.CarveResult) -> GraphEstimate:
+        opts = self.options
+        status = CARVE_STATUS[carved.status]
+        if status == "empty":
+            return GraphEstimate(carved, None, None, None, "empty")
+        scooped = scoop.scoop_skeleton(carved.occupancy, carved.grid, opts.scoop)
+        if scooped.status == scoop.STATUS_EMPTY:
+            return GraphEstimate(carved, scooped, None, None, "empty")
+        graph = prune_graph(scooped.graph, **dataclasses.asdict(opts.prune))
+        if graph.n_nodes > opts.max_nodes:
+            return GraphEstimate(carved, scooped, graph, None, "too_many_nodes" if status == "ok" else status)
+        return GraphEstimate(carved, scooped, graph, graph.to_padded(opts.max_nodes), status)
+
     def _from_occupancy(self, carved: carve.CarveResult, start: float, t_carve: float) -> PoseEstimate:
         opts = self.options
         occupancy, grid = carved.occupancy, carved.grid
@@ -169,29 +206,25 @@ class PoseEstimator:
 
         if carve_status == "empty":
             return done("empty")
-        scooped = scoop.scoop_skeleton(occupancy, grid, opts.scoop)
-        if scooped.status == scoop.STATUS_EMPTY:
-            times["scoop"] = 1000 * (time.perf_counter() - t_carve)
-            return done("empty", scoop_status=scooped.status)
-        graph = prune_graph(scooped.graph, **dataclasses.asdict(opts.prune))
+        staged = self._graph(carved)
         t_scoop = time.perf_counter()
         times["scoop"] = 1000 * (t_scoop - t_carve)
-        status = "ok" if carve_status == "ok" else carve_status
-        if graph.n_nodes > opts.max_nodes:
-            return done("too_many_nodes" if status == "ok" else status, graph=graph, scoop_status=scooped.status)
-        padded = graph.to_padded(opts.max_nodes)
+        graph, padded, status = staged.graph, staged.padded, staged.status
+        scoop_status = staged.scooped.status
+        if graph is None or padded is None:
+            return done(status, graph=graph, scoop_status=scoop_status)
         labels = match.label_graph(padded, self.descriptors, opts.match)
         t_match = time.perf_counter()
         times["match"] = 1000 * (t_match - t_scoop)
         if labels.status == "invalid_graph" or not (labels.nodes >= 0).any():
-            return done(labels.status if status == "ok" else status, labels=labels, graph=graph, scoop_status=scooped.status)
+            return done(labels.status if status == "ok" else status, labels=labels, graph=graph, scoop_status=scoop_status)
         if status == "ok" and labels.status != "ok":
             status = labels.status
         joints, code = self._fit(padded, labels)
         times["fit"] = 1000 * (time.perf_counter() - t_match)
         if status == "ok" and code != 0:
             status = "fit_failed"
-        return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scooped.status, fit_result=code)
+        return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scoop_status, fit_result=code)
 
     def _fit(self, padded: PaddedGraph, labels: match.Labels) -> tuple[np.ndarray, int]:
         positions = labels.positions(padded)

@@ -52,6 +52,21 @@ def test_empty_silhouettes_give_a_status_not_an_exception(walk):
     assert result.status == "empty" and result.joints is None
 
 
+def test_skeletal_graph_is_the_estimators_own_graph(walk):
+    estimator, rig, positions, names, truth = walk
+    silhouettes = render.render_silhouettes(rig, positions[15], names)
+    staged, full = estimator.skeletal_graph(silhouettes), estimator(silhouettes)
+    assert staged.status == full.carve_status == "ok"
+    np.testing.assert_array_equal(staged.graph.positions, full.graph.positions)
+    np.testing.assert_array_equal(staged.padded.parent[: staged.graph.n_nodes], staged.graph.parent)
+    # the graph reaches the head, hands and feet of the walk (end nodes within the limb radius)
+    ends = staged.graph.positions[staged.graph.end_nodes()]
+    targets = truth[15, [JOINT_INDEX[j] for j in ("Head", "HandL", "HandR", "FootL", "FootR")]]
+    assert np.linalg.norm(ends[:, None] - targets[None], axis=-1).min(axis=0).max() < LIMB_RADIUS_M
+    empty = estimator.skeletal_graph(np.zeros_like(silhouettes))
+    assert (empty.status, empty.scooped, empty.graph, empty.padded) == ("empty", None, None, None)
+
+
 def test_second_frame_does_not_recompile(walk, caplog):
     estimator, rig, positions, names, _ = walk
     first, second = (render.render_silhouettes(rig, positions[f], names) for f in (0, 60))
