@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxskel import fit  # noqa: E402
-from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, Template  # noqa: E402
+from jaxskel.skeleton import Template, random_pose, symmetric_template  # noqa: E402
 
 # A frame counts as failed when a joint is farther than this from the truth: with 1 cm of jitter on
 # the graph's nodes the fitted joints are off by ~1 cm (median) and up to ~3 cm, so this flags wrong
@@ -44,38 +44,10 @@ NOISE_M = 0.01
 
 
 def adult_template() -> Template:
-    left = {"Head": (0.0, 0.0, 1.75), "Neck": (0.0, 0.0, 1.50), "Pelvis": (0.0, 0.0, 1.00),
-            "ShoulderL": (0.18, 0.0, 1.47), "ElbowL": (0.22, 0.0, 1.18), "HandL": (0.25, 0.0, 0.92),
-            "HipL": (0.10, 0.0, 0.95), "KneeL": (0.10, 0.02, 0.52), "FootL": (0.10, 0.0, 0.08)}
-    pos = dict(left)
-    for name, (x, y, z) in left.items():
-        if name.endswith("L"):
-            pos[name[:-1] + "R"] = (-x, y, z)
-    return Template(np.array([pos[j] for j in JOINTS]), name="adult")
-
-
-def _rotation(w):
-    angle = np.linalg.norm(w)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
-
-
-def random_pose(rng, template: Template, limb_angle=1.0, torso_angle=0.15) -> np.ndarray:
-    """A pose with the template's bone lengths: rest directions turned at random."""
-    rest, lengths = template.rest_positions, template.bone_lengths
-    yaw = _rotation(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
-    joints = np.zeros_like(rest)
-    joints[JOINT_INDEX["Pelvis"]] = rest[JOINT_INDEX["Pelvis"]] + [*rng.normal(0, 0.3, 2), 0.0]
-    for b, (p, c) in enumerate(BONES):
-        d = (rest[c] - rest[p]) / np.linalg.norm(rest[c] - rest[p])
-        torso = JOINTS[c] in ("Neck", "Head") or JOINTS[c][:-1] in ("Shoulder", "Hip")
-        w = rng.normal(size=3)
-        w *= rng.uniform(0, torso_angle if torso else limb_angle) / np.linalg.norm(w)
-        joints[c] = joints[p] + lengths[b] * yaw @ _rotation(w) @ d
-    return joints
+    return symmetric_template({
+        "Head": (0.0, 0.0, 1.75), "Neck": (0.0, 0.0, 1.50), "Pelvis": (0.0, 0.0, 1.00),
+        "ShoulderL": (0.18, 0.0, 1.47), "ElbowL": (0.22, 0.0, 1.18), "HandL": (0.25, 0.0, 0.92),
+        "HipL": (0.10, 0.0, 0.95), "KneeL": (0.10, 0.02, 0.52), "FootL": (0.10, 0.0, 0.08)}, name="adult")
 
 
 def make_frames(n: int, seed: int = 0, noise: float = NOISE_M):

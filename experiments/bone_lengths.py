@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxskel import fit  # noqa: E402
-from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, Template  # noqa: E402
+from jaxskel.skeleton import BONES, JOINTS, Template, random_pose, symmetric_template  # noqa: E402
 
 SUBJECT_LEFT = {  # metres, z up: a 1.78 m adult
     "Head": (0.0, 0.0, 1.78), "Neck": (0.0, 0.0, 1.52), "Pelvis": (0.0, 0.0, 1.01),
@@ -37,35 +37,12 @@ SUBJECT_LEFT = {  # metres, z up: a 1.78 m adult
 
 
 def subject_template() -> Template:
-    pos = dict(SUBJECT_LEFT)
-    for name, (x, y, z) in SUBJECT_LEFT.items():
-        if name.endswith("L"):
-            pos[name[:-1] + "R"] = (-x, y, z)
-    return Template(np.array([pos[j] for j in JOINTS]), name="subject")
+    return symmetric_template(SUBJECT_LEFT, name="subject")
 
 
-def _rotation(w):
-    angle = np.linalg.norm(w)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
-
-
-def random_pose(rng, template: Template) -> np.ndarray:
-    """A pose with the template's lengths: limbs turned up to 1 rad, torso up to 0.3 rad."""
-    rest, lengths = template.rest_positions, template.bone_lengths
-    yaw = _rotation(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
-    joints = np.zeros_like(rest)
-    joints[JOINT_INDEX["Pelvis"]] = rest[JOINT_INDEX["Pelvis"]]
-    for b, (p, c) in enumerate(BONES):
-        d = (rest[c] - rest[p]) / np.linalg.norm(rest[c] - rest[p])
-        torso = JOINTS[c] in ("Neck", "Head") or JOINTS[c][:-1] in ("Shoulder", "Hip")
-        w = rng.normal(size=3)
-        w *= rng.uniform(0.3 if not torso else 0.05, 0.3 if torso else 1.0) / np.linalg.norm(w)
-        joints[c] = joints[p] + lengths[b] * yaw @ _rotation(w) @ d
-    return joints
+def subject_pose(rng, template: Template) -> np.ndarray:
+    """A pose with the template's lengths: limbs turned 0.3-1 rad, torso 0.05-0.3 rad, not moved."""
+    return random_pose(rng, template, limb_angle=(0.3, 1.0), torso_angle=(0.05, 0.3), floor_shift=0.0)
 
 
 def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: float = 0.005,
@@ -76,7 +53,7 @@ def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: fl
     true = subject.bone_lengths
     # The wrong template: every bone 10-15 % too long or too short (``error`` is the mean).
     wrong = true * (1.0 + rng.choice([-1.0, 1.0], len(BONES)) * rng.uniform(error - 0.02, error + 0.03, len(BONES)))
-    poses = [random_pose(rng, subject) for _ in range(n_frames)]
+    poses = [subject_pose(rng, subject) for _ in range(n_frames)]
     synthetic = [fit.sample_graph_from_joints(p, noise=noise, seed=seed * 100 + i) for i, p in enumerate(poses)]
     graphs = jax.tree.map(lambda *x: jnp.stack(x), *[s.graph for s in synthetic])
     labelled = jnp.stack([jnp.asarray(s.labelled) for s in synthetic])

@@ -16,7 +16,6 @@ import csv
 import dataclasses
 import functools
 import io
-import json
 import math
 import os
 import tempfile
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxskel import datasets
-from jaxskel.config import ExperimentConfig, to_dict
+from jaxskel.config import ExperimentConfig
 from jaxskel.errors import ConfigError, InputError
 from jaxskel.skeleton import JOINTS
 
@@ -131,7 +130,9 @@ _ESTIMATORS: dict = {}
 
 def _estimator(config: ExperimentConfig, sequence: str):
     """One compiled estimator per (config, sequence) in each process: a sequence compiles once."""
-    key = (json.dumps(to_dict(config), sort_keys=True), sequence)  # configs hold dicts: not hashable
+    # What the estimator is built from: the motion, the rig and the pipeline's options (all hashable).
+    data = config.data
+    key = (data.source, data.cmu_dir, data.builtin_seconds, sequence, config.rig, pipeline_options(config))
     if key not in _ESTIMATORS:
         from jaxskel import pipeline, skeleton
 

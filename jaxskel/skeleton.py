@@ -163,3 +163,54 @@ def template_from_asf(skeleton: AsfSkeleton, name: str | None = None) -> Templat
     """
     positions, names = rest_positions(skeleton)
     return template_from_positions(positions, names, name=skeleton.name if name is None else name)
+
+
+def symmetric_template(centre_and_left: dict[str, tuple], name: str = "template") -> Template:
+    """A template from the rest positions (metres) of the centre joints (Head, Neck, Pelvis) and the
+    left ones; each right joint is its left joint mirrored in x (the subject faces -y or +y)."""
+    positions = dict(centre_and_left)
+    for joint, (x, y, z) in centre_and_left.items():
+        if joint.endswith("L"):
+            positions[joint[:-1] + "R"] = (-x, y, z)
+    missing = [j for j in JOINTS if j not in positions]
+    if missing:
+        raise InputError(f"symmetric_template: expected positions of the centre and left joints, missing {missing}")
+    return Template(np.array([positions[j] for j in JOINTS], dtype=np.float64), name=name)
+
+
+def _is_torso_bone(child: int) -> bool:
+    """Neck, head and the girdle bones (neck-shoulder, pelvis-hip) turn little in a real body."""
+    name = JOINTS[child]
+    return name in ("Neck", "Head") or name[:-1] in ("Shoulder", "Hip")
+
+
+def random_pose(
+    rng: np.random.Generator,
+    template: Template,
+    limb_angle: tuple[float, float] = (0.0, 1.0),
+    torso_angle: tuple[float, float] = (0.0, 0.15),
+    floor_shift: float = 0.3,
+) -> Float[np.ndarray, "J 3"]:
+    """Joints (15, 3) with exactly the template's bone lengths, for synthetic tests and studies.
+
+    Every rest bone direction is turned about a random axis by an angle drawn uniformly from
+    ``limb_angle`` (radians, limbs) or ``torso_angle`` (neck, head and girdle bones); the whole body
+    is turned about z at random and, with ``floor_shift`` > 0, its pelvis moved on the floor by a
+    normal offset of that standard deviation (metres).
+    """
+    from jaxskel.camera import rodrigues
+
+    rest, lengths = template.rest_positions, template.bone_lengths
+    yaw = rodrigues(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
+    joints = np.zeros_like(rest)
+    pelvis = JOINT_INDEX["Pelvis"]
+    joints[pelvis] = rest[pelvis]
+    if floor_shift > 0:
+        joints[pelvis] = joints[pelvis] + [*rng.normal(0.0, floor_shift, 2), 0.0]
+    for b, (p, c) in enumerate(BONES):
+        direction = (rest[c] - rest[p]) / np.linalg.norm(rest[c] - rest[p])
+        low, high = torso_angle if _is_torso_bone(c) else limb_angle
+        axis = rng.normal(size=3)
+        turn = rodrigues(axis * rng.uniform(low, high) / np.linalg.norm(axis))
+        joints[c] = joints[p] + lengths[b] * yaw @ turn @ direction
+    return joints

@@ -14,10 +14,11 @@ import optimistix as optx
 import pytest
 from jaxtyping import TypeCheckError
 
-from jaxskel import fit
+from jaxskel import fit, skeleton
+from jaxskel.camera import rodrigues
 from jaxskel.errors import InputError
 from jaxskel.graph import PaddedGraph
-from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, Template
+from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, symmetric_template
 
 # The issue's acceptance bounds.
 BONE_LENGTH_TOL = 1e-3  # m: fitted bone lengths vs the template's
@@ -41,41 +42,12 @@ _ADULT_LEFT = {  # metres, z up, subject facing -y; left side is +x
 }
 
 
-def _adult_template() -> Template:
-    pos = dict(_ADULT_LEFT)
-    for name, (x, y, z) in _ADULT_LEFT.items():
-        if name.endswith("L"):
-            pos[name[:-1] + "R"] = (-x, y, z)
-    return Template(np.array([pos[j] for j in JOINTS]), name="adult")
-
-
-TEMPLATE = _adult_template()
-
-
-def _rotation(w):
-    angle = np.linalg.norm(w)
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+TEMPLATE = symmetric_template(_ADULT_LEFT, name="adult")
 
 
 def random_pose(rng, template=TEMPLATE, limb_angle=1.0, torso_angle=0.15):
-    """A pose with exactly the template's bone lengths: every rest bone direction turned by a
-    random rotation (up to ``limb_angle`` rad for limbs, ``torso_angle`` for torso and girdle
-    bones), the whole body turned about z and moved on the floor."""
-    rest, lengths = template.rest_positions, template.bone_lengths
-    yaw = _rotation(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
-    joints = np.zeros_like(rest)
-    joints[JOINT_INDEX["Pelvis"]] = rest[JOINT_INDEX["Pelvis"]] + [*rng.normal(0, 0.3, 2), 0.0]
-    for b, (p, c) in enumerate(BONES):
-        d = (rest[c] - rest[p]) / np.linalg.norm(rest[c] - rest[p])
-        limit = torso_angle if JOINTS[c] in ("Neck", "Head") or JOINTS[c][:-1] in ("Shoulder", "Hip") else limb_angle
-        w = rng.normal(size=3)
-        w *= rng.uniform(0, limit) / np.linalg.norm(w)
-        joints[c] = joints[p] + lengths[b] * yaw @ _rotation(w) @ d
-    return joints
+    """A pose with exactly the template's bone lengths (skeleton.random_pose)."""
+    return skeleton.random_pose(rng, template, limb_angle=(0.0, limb_angle), torso_angle=(0.0, torso_angle))
 
 
 def bone_lengths_of(joints):
@@ -158,7 +130,7 @@ def test_perturbed_initialisation_converges_to_the_same_pose(frames):
             j = np.zeros_like(pose)
             j[JOINT_INDEX["Pelvis"]] = pose[JOINT_INDEX["Pelvis"]] + scale * shift
             for b, (p, c) in enumerate(BONES):
-                j[c] = j[p] + _rotation(scale * turns[b]) @ (pose[c] - pose[p])
+                j[c] = j[p] + rodrigues(scale * turns[b]) @ (pose[c] - pose[p])
             return j
 
         scale = 1.0

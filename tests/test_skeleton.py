@@ -133,3 +133,37 @@ def test_template_from_positions():
     template = template_from_positions(positions[5], names, name="frame5")
     np.testing.assert_array_equal(template.rest_positions, cmu_joints(positions[5], names))
     assert template.name == "frame5"
+
+
+def test_symmetric_template_mirrors_the_left_side():
+    from jaxskel.errors import InputError
+    from jaxskel.skeleton import symmetric_template
+
+    left = {"Head": (0, 0, 1.7), "Neck": (0, 0, 1.5), "Pelvis": (0, 0, 1.0), "ShoulderL": (0.2, 0, 1.45),
+            "ElbowL": (0.25, 0, 1.2), "HandL": (0.28, 0, 0.95), "HipL": (0.1, 0, 0.95), "KneeL": (0.1, 0.02, 0.5),
+            "FootL": (0.1, 0, 0.08)}
+    t = symmetric_template(left)
+    for joint in ("ShoulderL", "ElbowL", "HandL", "HipL", "KneeL", "FootL"):
+        x, y, z = left[joint]
+        np.testing.assert_array_equal(t.rest_positions[JOINT_INDEX[joint[:-1] + "R"]], (-x, y, z))
+    with pytest.raises(InputError, match="HandL"):
+        symmetric_template({k: v for k, v in left.items() if k != "HandL"})
+
+
+def test_random_pose_keeps_bone_lengths_and_turns_within_the_ranges():
+    from jaxskel.skeleton import BONES, random_pose, template_from_asf
+    from jaxskel.builtin import builtin_skeleton
+
+    template = template_from_asf(builtin_skeleton())
+    rest = template.rest_positions
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pose = random_pose(rng, template, limb_angle=(0.2, 0.6))
+        parent, child = np.array(BONES).T
+        np.testing.assert_allclose(np.linalg.norm(pose[child] - pose[parent], axis=1), template.bone_lengths, rtol=1e-12)
+        assert abs(pose[JOINT_INDEX["Pelvis"], 2] - rest[JOINT_INDEX["Pelvis"], 2]) < 1e-12  # moved on the floor only
+    # no turns and no shift: a rigid rotation about the vertical through the pelvis
+    pose = random_pose(rng, template, limb_angle=(0.0, 0.0), torso_angle=(0.0, 0.0), floor_shift=0.0)
+    pairwise = lambda p: np.linalg.norm(p[:, None] - p[None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(pairwise(pose), pairwise(rest), atol=1e-12)
+    np.testing.assert_allclose(pose[:, 2], rest[:, 2], atol=1e-12)
