@@ -529,11 +529,13 @@ _LABEL_OF_JOINT = {j: i for i, j in enumerate(_LABEL_JOINT.tolist())}
 # Bones of each limb and of the torso (for the per-limb costs of the initialisation's search).
 _LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
 _TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
-# The search: the torso's turn about its up axis (8 turns, each with the best of 4 bends per limb),
-# then 12 bends per limb for that turn and for its half-turn flip.
+# The search: 12 bends per limb; without all four limb labels first the torso's turn about its up
+# axis (8 turns, each with the best of 4 bends per limb), then the fine bends for that turn and for
+# its half-turn flip.
 _N_YAW = 8
 _N_COARSE_BENDS = 4
 _N_BENDS = 12
+_LIMB_END_LABELS = np.array([LABELLED_JOINTS.index(j) for j in ("HandL", "HandR", "FootL", "FootR")])
 _INIT_SAMPLES = 3  # per bone
 # Squared distance (m^2) beyond which a sample stops counting: one far-off limb (a bend not yet
 # right, a label on a spurious branch) must not outvote the rest.
@@ -644,22 +646,38 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None):
         limbs = jnp.stack([bc[b1] + bc[b2] for b1, b2 in _LIMB_BONES])
         return limbs, sum(bc[b] for b in _TORSO_BONES)
 
-    # The left-right axis from the labels fails when limbs cross (legs crossed, arms folded), and
-    # a torso turned the wrong way is a local minimum of the fit: try turns about the up axis,
-    # each with the best of a few bends per limb.
-    turns = jnp.arange(_N_YAW, dtype=dtype) * (2 * np.pi / _N_YAW)
-    lats = jax.vmap(lambda ang: _rotate_about(lat0, up, ang))(turns)
-    coarse = jnp.arange(_N_COARSE_BENDS, dtype=dtype) * (2 * np.pi / _N_COARSE_BENDS)
-    limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(coarse))(lats)
-    best = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
-    # Shoulders and hips look the same turned half round: only the limbs tell the torso from its
-    # flip, so decide between the two with the fine bends.
-    pair = jnp.stack([lats[best], -lats[best]])
     fine = jnp.arange(_N_BENDS, dtype=dtype) * (2 * np.pi / _N_BENDS)
-    limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(fine))(pair)
-    pick = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
-    lat = jnp.where(have_graph, pair[pick], lat0)
-    bends = jnp.where(have_graph, fine[jnp.argmin(limbs[pick], axis=0)], 0.0)
+
+    def labels_axis():
+        """The torso keeps the labels' left-right axis; the graph picks each limb's bend only."""
+        limbs, _ = jax.vmap(lambda bd: limb_and_torso_costs(lat0, bd))(fine)
+        return lat0, fine[jnp.argmin(limbs, axis=0)]
+
+    def searched_axis():
+        """Turns of the torso about the up axis, each with the best of a few bends per limb, then
+        the best turn against its half-turn flip with the fine bends (shoulders and hips look the
+        same turned half round: only the limbs tell them apart)."""
+        turns = jnp.arange(_N_YAW, dtype=dtype) * (2 * np.pi / _N_YAW)
+        lats = jax.vmap(lambda ang: _rotate_about(lat0, up, ang))(turns)
+        coarse = jnp.arange(_N_COARSE_BENDS, dtype=dtype) * (2 * np.pi / _N_COARSE_BENDS)
+        limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(coarse))(lats)
+        best = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
+        pair = jnp.stack([lats[best], -lats[best]])
+        limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(fine))(pair)
+        pick = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
+        return pair[pick], fine[jnp.argmin(limbs[pick], axis=0)]
+
+    # With both hands and both feet labelled, the labels' axis (whose sides the matcher decided) is
+    # kept: a search for the turn whose bones lie closest to the graph picks wrong turns on scooped
+    # hulls, where arms hanging by the torso lie near its nodes whichever side they start from (on
+    # every 70th frame of the Table 1 sequences: initial shoulders 13 cm from ground truth with the
+    # search, 8 cm with the labels' axis, and all joints within 10 cm after the fit in 12 % against
+    # 18 % of frames). With a limb label missing the axis rests on one pair (crossed legs turn it),
+    # and the search decides.
+    sided = jnp.all(mask[_LIMB_END_LABELS])
+    lat, bends = jax.lax.cond(sided, labels_axis, searched_axis)
+    lat = jnp.where(have_graph, lat, lat0)
+    bends = jnp.where(have_graph, bends, 0.0)
     return pose_for(lat, bends)
 
 

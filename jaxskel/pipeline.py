@@ -43,6 +43,8 @@ from jaxskel.skeleton import LABELLED_JOINTS, Template
 STAGES = ("carve", "scoop", "match", "fit")
 # Carving's statuses, as the pipeline names them.
 CARVE_STATUS = {"ok": "ok", "empty": "empty", "cut": "outside_grid", "extra": "extra_volume"}
+# The pipeline's weight of the fit's girdle prior (FitParams' own default is 0, off).
+GIRDLE_PRIOR_WEIGHT = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,8 +72,11 @@ class PipelineOptions:
     prune: PruneParams = PruneParams()
     match: match.MatchOptions = match.MatchOptions()
     # Scooped hulls of arms hanging by the torso have no upper arms: the girdle prior keeps the
-    # shoulders where the initialisation put them (see FitParams.girdle_prior_weight).
-    fit: fit.FitParams = fit.FitParams(girdle_prior_weight=1.0)
+    # shoulders where the initialisation put them (see FitParams.girdle_prior_weight). A weight of 3
+    # halved the median shoulder error of every 70th Table 1 frame (143/92 mm -> 90/78 mm) but cost
+    # the hands and feet 1-6 mm, and pulled a foot (walk) and the head (chair) of the synthetic hard
+    # frames past 10 cm: 1 is kept.
+    fit: fit.FitParams = fit.FitParams(girdle_prior_weight=GIRDLE_PRIOR_WEIGHT)
     max_nodes: int = DEFAULT_MAX_NODES
 
 
@@ -88,7 +93,7 @@ def options_from_sections(grid_shape=PAPER_SHAPE, voxel_size=PAPER_VOXEL_SIZE, c
         scoop=build(scoop_module.ScoopParams, scoop or {}, path, "scoop."),
         prune=build(PruneParams, prune or {}, path, "prune."),
         match=build(match_module.MatchOptions, match or {}, path, "match."),
-        fit=build(fit_module.FitParams, {"girdle_prior_weight": 1.0, **(fit or {})}, path, "fit."),
+        fit=build(fit_module.FitParams, {"girdle_prior_weight": GIRDLE_PRIOR_WEIGHT, **(fit or {})}, path, "fit."),
         max_nodes=max_nodes,
     )
 

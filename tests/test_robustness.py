@@ -365,11 +365,9 @@ def test_person_just_outside_the_capture_area_but_seen_by_every_camera_is_estima
     assert np.all(errors(result, scene.truth(points), ENDS) < LABEL_TOL)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "fit.init_joints_from_labels with a graph (the pipeline's) turns the torso half round on this "
-    "plain walk frame (and frame 60: 2 of frames 0, 10, ..., 110 of the walk): ShoulderL is placed at the right "
-    "shoulder, the girdle prior keeps it there, and status is 'ok'; without the graph it is right"))
 def test_plain_walk_frame_keeps_shoulders_and_hips_on_their_sides(scene):
+    """The initialisation's search for the torso's turn once put ShoulderL at the right shoulder on
+    this frame (status 'ok'); with all four limbs labelled the labels' left-right axis now holds."""
     result = scene.estimate("walk", lambda: render.render_silhouettes(scene.rig, scene.points, scene.names))
     truth = scene.truth(scene.points)
     for left, right in (("ShoulderL", "ShoulderR"), ("HipL", "HipR")):
@@ -378,7 +376,7 @@ def test_plain_walk_frame_keeps_shoulders_and_hips_on_their_sides(scene):
 
 
 def test_plain_walk_frame_status_and_ends(scene):
-    """The reference frame of the xfail above: everything else about it is right."""
+    """The same plain walk frame: status and end joints."""
     result = scene.estimate("walk", lambda: render.render_silhouettes(scene.rig, scene.points, scene.names))
     check_frame(result, scene.template)
     assert result.status == "ok"
