@@ -38,9 +38,11 @@ Grid placement (:func:`carve_frame`)
    :data:`COARSE_BLOCK` = 16 voxels = 24 cm). A coarse block is kept when it *may* hold an
    occupied voxel (the conservative block test below), so the coarse occupancy contains the hull.
 2. The fine grid (its shape and voxel size fixed, the paper's 96 x 96 x 128 x 15 mm by default) is
-   centred in x and y on the bounding box of the kept coarse blocks; its bottom is the capture
-   area's floor unless the kept blocks reach higher than the grid is tall, then it is the bottom of
-   the lowest kept block (a jump). The origin is snapped to the voxel lattice of the capture area.
+   centred in x and y on the bounding box of the largest 26-connected piece of kept coarse blocks
+   (the person; among pieces of equal size the one nearest the capture area's centre), so that a
+   second person or an object apart from the person does not pull the grid off them; its bottom is
+   the capture area's floor unless that piece reaches higher than the grid is tall, then it is the
+   bottom of its lowest block (a jump). The origin is snapped to the voxel lattice of the capture area.
 3. ``CarveResult.fits`` says whether every kept coarse block lies inside the fine grid (then
    nothing can have been cut); ``touches_border`` whether the carved hull reaches a face of the
    fine grid other than a face lying on the floor (then the person most likely continues outside).
@@ -432,6 +434,32 @@ def _stage_write(occupied, flat, *, grid_shape):
     return jnp.zeros(X * Y * Z, bool).at[flat.reshape(-1)].set(occupied.reshape(-1), mode="drop").reshape(X, Y, Z)
 
 
+def _main_component(coarse):
+    """The 26-connected component of the coarse blocks that holds the most blocks (ties: the one
+    whose blocks lie nearest the capture area's centre), where the fine grid goes.
+
+    Labels spread as the largest linear index of each component, one neighbourhood per step, until
+    they stop changing (a few steps for a body: its extent in blocks)."""
+    n = coarse.size
+    ids = jnp.where(coarse, jnp.arange(1, n + 1, dtype=jnp.int32).reshape(coarse.shape), 0)
+
+    def spread(state):
+        labels, _ = state
+        grown = jax.lax.reduce_window(labels, 0, jax.lax.max, (3, 3, 3), (1, 1, 1), "SAME")
+        grown = jnp.where(coarse, grown, 0)
+        return grown, jnp.any(grown != labels)
+
+    labels, _ = jax.lax.while_loop(lambda state: state[1], spread, (ids, jnp.asarray(True)))
+    flat = labels.ravel()
+    size = jnp.zeros(n + 1, _F32).at[flat].add(1.0)
+    centre = (np.asarray(coarse.shape, np.float32) - 1) / 2
+    cells = np.stack(np.meshgrid(*[np.arange(k) for k in coarse.shape], indexing="ij"), -1).reshape(-1, 3)
+    distance_sum = jnp.zeros(n + 1, _F32).at[flat].add(jnp.asarray(np.linalg.norm(cells - centre, axis=1), _F32))
+    mean_distance = distance_sum / jnp.maximum(size, 1.0)
+    largest = (size == jnp.max(size[1:])) & (jnp.arange(n + 1) > 0)
+    return coarse & (labels == jnp.argmin(jnp.where(largest, mean_distance, jnp.inf)))
+
+
 def _stage_place(silhouettes, cams, capture_queries, capture_origin, voxel_size, min_views, *,
                  distorted, grid_shape, n_blocks):
     """Placement: coarse carve of the capture area -> the fine grid's origin (in capture voxels)
@@ -441,10 +469,11 @@ def _stage_place(silhouettes, cams, capture_queries, capture_origin, voxel_size,
     shape = np.asarray(grid_shape)
     nc = coarse.shape
     any_set = coarse.any()
+    person = _stored(_main_component(coarse))
     start = []
     spans = []
     for a in range(3):
-        along = coarse.any(axis=tuple(b for b in range(3) if b != a))
+        along = person.any(axis=tuple(b for b in range(3) if b != a))
         first = jnp.argmax(along)
         last = nc[a] - 1 - jnp.argmax(along[::-1])
         spans.append((first, last))

@@ -8,11 +8,13 @@ grid, arms against the body): it returns a status and, where the method can stil
 Statuses (``PoseEstimate.status``, the first problem met, in pipeline order):
 
 - ``ok``: every stage succeeded.
-- ``empty``: no occupied voxel (empty silhouettes, or a person no camera sees): no joints.
+- ``empty``: no occupied voxel in the capture area (empty silhouettes, or a person outside the
+  rig's common field of view, :func:`jaxskel.carve.capture_grid`): no joints.
 - ``outside_grid``: the hull reaches a side or the top of the fine grid, so the person most likely
   continues outside it (carving's ``cut``); the frame goes on with what the grid holds.
 - ``extra_volume``: carving found volume outside the fine grid that does not touch it (a second
-  person or object, or ghost volume); it is left out and the frame goes on.
+  person or object, or ghost volume); the grid goes on the largest piece, the rest is left out
+  and the frame goes on.
 - ``too_many_nodes``: the graph exceeds ``max_nodes``: no joints.
 - the labelling statuses of :class:`jaxskel.match.Labels`: ``invalid_graph`` (no joints),
   ``too_few_end_nodes`` (e.g. arms against the body: the joints that were labelled are used, the

@@ -250,6 +250,25 @@ def test_a_person_wider_than_the_grid_is_reported_not_cut_silently():
     assert result.status in ("cut", "extra")
 
 
+def test_the_grid_goes_on_the_largest_piece_and_reports_the_rest():
+    """Two apart volumes: the fine grid holds the larger whole (its voxels equal the reference's) and
+    the smaller one, outside it, makes the status 'extra' -- whichever side each is on."""
+    rig = camera.ring_rig()
+    for big_x, small_x in ((-0.6, 0.7), (0.6, -0.7)):
+        big, small = np.array([big_x, 0.1, 1.0]), np.array([small_x, -0.1, 1.0])
+        silhouettes = sphere_silhouettes(rig, big, 0.3) | sphere_silhouettes(rig, small, 0.12)
+        result = carve.carve_frame(silhouettes, carve.make_carver(rig))
+        grid = result.grid
+        assert result.status == "extra" and not result.fits and not result.touches_border
+        centres = grid.centers()
+        # every voxel deeper than a pixel's footprint plus half a voxel diagonal (as for one sphere)
+        in_big = np.linalg.norm(centres - big, axis=-1) <= 0.3 - 0.01 - grid.voxel_size * math.sqrt(3) / 2
+        assert in_big.sum() > 0 and np.all(result.occupancy[in_big])
+        lo, hi = np.asarray(grid.origin), np.asarray(grid.origin) + np.asarray(grid.extent)
+        assert not np.all((small >= lo) & (small <= hi))  # the small sphere's centre is left out
+        assert_matches_reference(result.occupancy, silhouettes, rig, grid)
+
+
 def test_a_jump_lifts_the_grid_off_the_floor():
     rig = camera.ring_rig()
     # A column from 0.5 m up to 2.3 m (taller than the 1.92 m grid above the floor would reach).

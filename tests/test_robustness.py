@@ -180,29 +180,16 @@ def _two_people(scene, dx):
                           | render.render_silhouettes(scene.rig, other, scene.names))
 
 
-def test_second_person_in_the_capture_area_cuts_the_first(scene):
+def test_second_person_in_the_capture_area_is_extra_volume(scene):
     """A second body 1.5 m to the side (both inside the capture area, OR-ed silhouettes): the fine
-    grid is centred on the bounding box of *all* coarse volume, i.e. between the two, so it cuts
-    both: ``outside_grid``. The first person's head and feet are still found; its right arm lies
-    outside the grid."""
+    grid goes on the largest connected piece of the coarse carve (equal bodies: the one nearer the
+    capture area's centre, here the first), the other is ``extra_volume``, left out, and the first
+    person is complete."""
     result = _two_people(scene, 1.5)
     truth = scene.truth(scene.points)
     capture = scene.estimator.carver.capture
     assert capture.origin[0] + capture.extent[0] > scene.points[0, 0] + 1.5 + 0.2  # the second body is (nearly all) in it
     check_frame(result, scene.template)
-    assert result.status == "outside_grid" and result.joints is not None
-    assert errors(result, truth, [HEAD])[0] < LABEL_TOL
-    assert np.all(errors(result, truth, FEET) < LABEL_TOL)
-    assert truth[JOINT_INDEX["HandR"], 0] < result.grid.origin[0]  # the grid left out the first person's right hand
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "pipeline.py documents a second person as 'extra_volume' with the frame going on, but carving "
-    "centres the fine grid between the two people (carve._stage_place: bounding box of every kept "
-    "coarse block), so the frame is 'outside_grid' and the first person's right hand is 38 cm off"))
-def test_second_person_in_the_capture_area_is_extra_volume(scene):
-    result = _two_people(scene, 1.5)
-    truth = scene.truth(scene.points)
     assert result.status == "extra_volume"
     assert np.all(errors(result, truth, ENDS) < LABEL_TOL)
 
