@@ -18,13 +18,16 @@ rig, the same frames for every peer. Reported (medians after compilation, many r
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import machine, median_ms, write_json  # noqa: E402
 
 from jaxskel import carve, render
 from jaxskel.builtin import builtin_motion, builtin_skeleton
@@ -32,16 +35,6 @@ from jaxskel.camera import ring_rig
 from jaxskel.mocap import forward_kinematics
 
 BATCH = 8
-
-
-def _median_ms(function, inputs, repeats: int, clock=time.perf_counter) -> float:
-    times = []
-    for r in range(repeats):
-        item = inputs[r % len(inputs)]
-        start = clock()
-        function(item)
-        times.append(clock() - start)
-    return 1e3 * statistics.median(times)
 
 
 def run(quick: bool = False) -> dict:
@@ -77,7 +70,7 @@ def run(quick: bool = False) -> dict:
     on_device = [jax.device_put(f) for f in frames]
     origin = results[0].grid.origin
     jax.block_until_ready(carver.hull(on_device[0], origin))
-    hull_ms = _median_ms(lambda f: jax.block_until_ready(carver.hull(f, origin)), on_device, repeats)
+    hull_ms = median_ms(lambda f: jax.block_until_ready(carver.hull(f, origin)), on_device, repeats)
     dense = carver._kernels["single"]
     vs, mv = carver._scalars
     origin_device = jax.numpy.asarray(origin, jax.numpy.float32)
@@ -87,7 +80,7 @@ def run(quick: bool = False) -> dict:
         return jax.block_until_ready(dense["write"](occupied, flat))
 
     dense_carve(on_device[0])
-    dense_ms = _median_ms(dense_carve, on_device, max(3, repeats // 4))
+    dense_ms = median_ms(dense_carve, on_device, max(3, repeats // 4))
 
     checked = frames[: 2 if quick else 3]
     times = []
@@ -124,7 +117,7 @@ def run(quick: bool = False) -> dict:
         "overflow_frames": int(sum(r.overflow for r in results)),
         "capacities": {"blocks_8": carver.block_capacity, "sub_blocks_4": carver.sub_capacity},
         "fast_path": "coarse-to-fine block tests (pooled summed-area tables) -> 4^3 candidate blocks, staged jits",
-        "machine": f"{platform.processor() or platform.machine()}, {platform.python_implementation()} {platform.python_version()}",
+        "machine": machine(),
     }
 
 
@@ -141,9 +134,7 @@ def main(argv=None) -> None:
                        ("dense_ms", "dense fallback (every voxel)"), ("jaxskel_cpu_ms", "carve_frame, process CPU time"),
                        ("batched_cpu_ms", "carve_batch, process CPU time / frame")):
         print(f"  {label:40s} {r[key]:9.2f} ms")
-    if args.out:
-        with open(args.out, "w") as handle:
-            json.dump(r, handle, indent=2)
+    write_json(args.out, r)
 
 
 if __name__ == "__main__":

@@ -13,27 +13,20 @@ about 1 ms per ray it would take over an hour per frame.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import machine, median_ms, write_json  # noqa: E402
 
 from jaxskel import render
 from jaxskel.body import BodyShape, body_polytopes
 from jaxskel.builtin import builtin_motion, builtin_skeleton
 from jaxskel.camera import ring_rig
 from jaxskel.mocap import forward_kinematics
-
-
-def _median_ms(function, inputs, clock=time.perf_counter) -> float:
-    times = []
-    for item in inputs:
-        start = clock()
-        function(item)
-        times.append(clock() - start)
-    return 1e3 * statistics.median(times)
 
 
 def run(quick: bool = False) -> dict:
@@ -44,12 +37,12 @@ def run(quick: bool = False) -> dict:
     frames = positions[:: 6 if quick else 1]
     render.render_silhouettes(rig, frames[0], names, shape)  # warm the capsule cache
 
-    frame_ms = _median_ms(lambda p: render.render_silhouettes(rig, p, names, shape), frames)
+    frame_ms = median_ms(lambda p: render.render_silhouettes(rig, p, names, shape), frames)
     # CPU time of this process: less disturbed than wall time on a machine shared with other jobs
-    frame_cpu_ms = _median_ms(lambda p: render.render_silhouettes(rig, p, names, shape), frames, time.process_time)
-    body_ms = _median_ms(lambda p: render.convex_parts(body_polytopes(p, names, shape)), frames)
+    frame_cpu_ms = median_ms(lambda p: render.render_silhouettes(rig, p, names, shape), frames, clock=time.process_time)
+    body_ms = median_ms(lambda p: render.convex_parts(body_polytopes(p, names, shape)), frames)
     parts = [render.convex_parts(body_polytopes(p, names, shape)) for p in frames]
-    raster_ms = _median_ms(lambda pa: render.render_parts(rig, pa), parts)
+    raster_ms = median_ms(lambda pa: render.render_parts(rig, pa), parts)
 
     def point_in_polygon(pa):
         out = np.zeros((len(rig),) + rig.image_shape, dtype=bool)
@@ -58,7 +51,7 @@ def run(quick: bool = False) -> dict:
         return out
 
     peer_frames = parts[:: 4 if quick else 2]
-    peer_ms = _median_ms(point_in_polygon, peer_frames)
+    peer_ms = median_ms(point_in_polygon, peer_frames)
     assert np.array_equal(point_in_polygon(parts[0]), render.render_parts(rig, parts[0]))  # same images
     H, W = rig.image_shape
     return {
@@ -72,7 +65,7 @@ def run(quick: bool = False) -> dict:
         "body_parts_ms": body_ms,
         "rasterise_ms": raster_ms,
         "peers": {"point_in_polygon_rasterise_ms": peer_ms},
-        "machine": f"{platform.processor() or platform.machine()}, {platform.python_implementation()} {platform.python_version()}",
+        "machine": machine(),
     }
 
 
@@ -89,9 +82,7 @@ def main(argv=None) -> None:
     print(f"  {'  body parts':36s} {result['body_parts_ms']:8.2f} ms")
     print(f"  {'  rasterise (row spans)':36s} {result['rasterise_ms']:8.2f} ms")
     print(f"  {'peer: rasterise (point in polygon)':36s} {result['peers']['point_in_polygon_rasterise_ms']:8.2f} ms")
-    if args.out:
-        with open(args.out, "w") as handle:
-            json.dump(result, handle, indent=2)
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -536,28 +536,7 @@ def test_amc_without_frames(tmp_path, skeleton):
         mocap.read_amc(tmp_path / "none.amc", skeleton)
 
 
-BVH = """HIERARCHY
-ROOT hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT knee
-  {
-    OFFSET 0 -10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 -10 0
-    }
-  }
-}
-MOTION
-Frames: 3
-Frame Time: 0.0083333
-0 100 0 0 0 0 0 0 0
-10 100 0 0 0 0 90 90 0
-10 100 0 90 0 0 0 0 0
-"""
+BVH = (Path(__file__).parent / "data" / "two_bone.bvh").read_text()  # the one of test_mocap.py
 
 
 def _deep_bvh(depth: int) -> str:

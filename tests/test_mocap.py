@@ -343,28 +343,8 @@ def test_bad_asf(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # BVH
 
-HAND_BVH = """HIERARCHY
-ROOT hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT knee
-  {
-    OFFSET 0 -10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 -10 0
-    }
-  }
-}
-MOTION
-Frames: 3
-Frame Time: 0.0083333
-0 100 0 0 0 0 0 0 0
-10 100 0 0 0 0 90 90 0
-10 100 0 90 0 0 0 0 0
-"""
+# A hand-written two-bone BVH: a root with one child and its end site, three frames.
+HAND_BVH = (Path(__file__).parent / "data" / "two_bone.bvh").read_text()
 
 
 def test_bvh_known_answer(tmp_path):
