@@ -551,7 +551,7 @@ def _nearest_node_d2(points, nodes, valid):
     return jnp.maximum(jnp.min(d2, axis=1), 0.0)
 
 
-def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None):
+def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None):
     dtype = jnp.float32
     rest = jnp.asarray(rest, dtype)
     lengths = jnp.asarray(lengths, dtype)
@@ -587,6 +587,13 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None):
         (pl, hl), (pr, hr) = label(left), label(right)
         lr = lr + jnp.where(hl & hr, w, 0.0) * (pl - pr)
     lat0 = _orthogonal_unit(lr, up, _orthogonal_unit(lat_r, up, _any_perpendicular(up)))
+    # The legs' hinges (match's left/right rule) give the body's left whatever the stride; the hands'
+    # and feet's differences lean towards the walking direction by the stride.
+    hinged = jnp.zeros((), bool)
+    if left_axis is not None:
+        left_axis = jnp.asarray(left_axis, dtype)
+        hinged = jnp.linalg.norm(left_axis) > 0.5
+        lat0 = jnp.where(hinged, _orthogonal_unit(left_axis, up, lat0), lat0)
 
     def pose_for(lat, bends):
         """Joints for a torso facing ``lat`` (left) and each limb's bend turned by ``bends`` (4,) rad
@@ -674,7 +681,7 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None):
     # search, 8 cm with the labels' axis, and all joints within 10 cm after the fit in 12 % against
     # 18 % of frames). With a limb label missing the axis rests on one pair (crossed legs turn it),
     # and the search decides.
-    sided = jnp.all(mask[_LIMB_END_LABELS])
+    sided = jnp.all(mask[_LIMB_END_LABELS]) | hinged
     lat, bends = jax.lax.cond(sided, labels_axis, searched_axis)
     lat = jnp.where(have_graph, lat, lat0)
     bends = jnp.where(have_graph, bends, 0.0)
@@ -688,13 +695,13 @@ def _rotate_about(v, axis, angle):
 
 
 @jax.jit
-def _init_jit(labelled, label_mask, rest, lengths):
-    return _init_one(labelled, label_mask, rest, lengths, None)
+def _init_jit(labelled, label_mask, rest, lengths, left_axis):
+    return _init_one(labelled, label_mask, rest, lengths, None, left_axis)
 
 
 @jax.jit
-def _init_graph_jit(labelled, label_mask, rest, lengths, graph):
-    return _init_one(labelled, label_mask, rest, lengths, graph)
+def _init_graph_jit(labelled, label_mask, rest, lengths, graph, left_axis):
+    return _init_one(labelled, label_mask, rest, lengths, graph, left_axis)
 
 
 # --------------------------------------------------------------------------------------------
@@ -758,6 +765,7 @@ def init_joints_from_labels(
     label_mask: Bool[ArrayLike, "7"] | None = None,
     *,
     bone_lengths: Float[ArrayLike, "B"] | None = None,
+    left_axis: Float[ArrayLike, "3"] | None = None,
 ) -> Float[Array, "J 3"]:
     """Initial joints (15, 3) m from the seven labelled nodes (paper §3.3).
 
@@ -770,6 +778,9 @@ def init_joints_from_labels(
     kinematics towards the hand and foot nodes: bent as in the template, or, when ``graph`` is
     given, along whichever of 12 bends around the shoulder-hand (hip-foot) axis puts the limb's
     bones closest to the graph. Bone lengths are exactly the template's (or ``bone_lengths``).
+    ``left_axis`` (3,), e.g. :attr:`jaxskel.match.Labels.left_axis`: the subject's left from the
+    legs' hinges; when given (non-zero) the torso's left-right axis follows it instead of the
+    hands' and feet's differences, which a walking stride turns.
     Jitted; the template's values are traced.
     """
     labelled = _check(labelled, (N_LABELS, 3), "labelled")
@@ -778,10 +789,11 @@ def init_joints_from_labels(
         raise InputError(f"template: expected a Template, got {type(template).__name__}")
     lengths = _bone_lengths_of(template if bone_lengths is None else bone_lengths, "bone_lengths")
     rest = jnp.asarray(template.rest_positions, jnp.float32)
+    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
     if graph is None:
-        return _init_jit(labelled, mask, rest, lengths)
+        return _init_jit(labelled, mask, rest, lengths, left)
     _check_graph(graph)
-    return _init_graph_jit(labelled, mask, rest, lengths, graph)
+    return _init_graph_jit(labelled, mask, rest, lengths, graph, left)
 
 
 def fit_skeleton(

@@ -899,6 +899,7 @@ def _stage_three(graph, geo: Geodesics, template: TemplateDescriptors, scale, as
     neck, pelvis = _interior_nodes(geo, mask, assign, template.interior, tree, interior_hands)
     margins = jnp.zeros(2, jnp.float32)
     swaps = jnp.zeros(2, bool)
+    left = jnp.zeros(3, jnp.float32)
     if left_right:
         present = assign >= 0
         node = jnp.where(present, geo.end_nodes[jnp.maximum(assign, 0)], 0)
@@ -962,7 +963,7 @@ def _stage_three(graph, geo: Geodesics, template: TemplateDescriptors, scale, as
         neck, pelvis = _interior_nodes(geo, mask, assign, template.interior, tree, interior_hands)  # with the final labels
     ends = jnp.where(assign >= 0, geo.end_nodes[jnp.maximum(assign, 0)], -1)
     nodes = jnp.concatenate([ends, jnp.stack([neck, pelvis])]).astype(jnp.int32)
-    return nodes, assign, swaps, margins
+    return nodes, assign, swaps, margins, left
 
 
 _STAGE_THREE_STATIC = ("left_right", "arm_axis", "arm_anchor", "interior_hands")
@@ -971,11 +972,11 @@ _stage_three_jit = jax.jit(_stage_three, static_argnames=_STAGE_THREE_STATIC)
 
 def _stage_three_packed(graph, geo, template, scale, assign, left_right, arm_axis, arm_anchor="torso",
                         interior_hands=False):
-    """_stage_three with its results in one float32 array (one transfer): nodes, assign, swaps, margins."""
-    nodes, assign, swaps, margins = _stage_three(graph, geo, template, scale, assign, left_right, arm_axis, arm_anchor,
-                                                 interior_hands)
+    """_stage_three with its results in one float32 array (one transfer): nodes, assign, swaps, margins, left."""
+    nodes, assign, swaps, margins, left = _stage_three(graph, geo, template, scale, assign, left_right, arm_axis,
+                                                       arm_anchor, interior_hands)
     return jnp.concatenate([nodes.astype(jnp.float32), assign.astype(jnp.float32), swaps.astype(jnp.float32),
-                            margins.astype(jnp.float32)])
+                            margins.astype(jnp.float32), left.astype(jnp.float32)])
 
 
 _stage_three_packed_jit = jax.jit(_stage_three_packed, static_argnames=_STAGE_THREE_STATIC)
@@ -1037,7 +1038,7 @@ def interior_and_sides(
     if arm_anchor not in ARM_ANCHORS:
         raise InputError(f"arm_anchor: expected one of {ARM_ANCHORS}, got {arm_anchor!r}")
     return _stage_three_jit(graph, geodesics, template, 1.0, np.asarray(assign, np.int32), bool(left_right), arm_axis,
-                            arm_anchor, bool(interior_hands))
+                            arm_anchor, bool(interior_hands))[:4]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1164,7 +1165,9 @@ class Labels:
     ``scale``: the template-to-graph scale used (1 without ``normalize_scale``). ``head_costs``
     (K,): the summed match cost of each head hypothesis (``MatchOptions.head_candidates``; NaN
     where the graph has fewer end nodes); ``hypothesis``: the one kept (0 = the root as the
-    reference); ``cost_matrix`` is that hypothesis' C.
+    reference); ``cost_matrix`` is that hypothesis' C. ``left_axis`` (3,): the subject's left as the
+    left/right rule found it from the legs' hinges (unit vector; zeros without feet or without the
+    rule), for the fit's initial torso.
     """
 
     nodes: Int[np.ndarray, "7"]
@@ -1179,6 +1182,7 @@ class Labels:
     scale: float = 1.0
     head_costs: Float[np.ndarray, "k"] = dataclasses.field(default_factory=lambda: np.zeros(0))
     hypothesis: int = 0
+    left_axis: Float[np.ndarray, "3"] = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def node(self, joint: str) -> int:
         """The graph node labelled ``joint`` (one of LABELLED_JOINTS), -1 when missing."""
@@ -1274,7 +1278,7 @@ def label_graph(
         options.arm_anchor, options.interior_hands,
     )), dtype=np.float64)
     nodes, final_assign = result[:7].astype(np.int64), result[7:12].astype(np.int64)
-    swaps, margins = result[12:14] > 0.5, result[14:16]
+    swaps, margins, left_axis = result[12:14] > 0.5, result[14:16], result[16:19]
     used = np.zeros(count, dtype=bool)
     used[final_assign[final_assign >= 0]] = True
     match_costs = np.array([costs_h[r, j] if r >= 0 else np.nan for j, r in enumerate(final_assign)])
@@ -1290,5 +1294,5 @@ def label_graph(
         nodes=np.asarray(nodes, dtype=np.int64), end_nodes=ends_h, spurious=ends_h[~used],
         cost_matrix=costs_h, match_costs=match_costs, status=status, num_end_nodes=num_end,
         swapped=(bool(swaps[0]), bool(swaps[1])), side_margins=np.asarray(margins, dtype=np.float64), scale=scale_h,
-        head_costs=totals, hypothesis=int(best),
+        head_costs=totals, hypothesis=int(best), left_axis=np.asarray(left_axis, dtype=np.float64),
     )

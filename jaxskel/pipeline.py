@@ -237,7 +237,8 @@ class PoseEstimator:
         positions = labels.positions(padded)
         mask = labels.nodes >= 0
         labelled = np.where(mask[:, None], positions, 0.0).astype(np.float32)
-        init = fit.init_joints_from_labels(labelled, self.template, graph=padded, label_mask=mask)
+        init = fit.init_joints_from_labels(labelled, self.template, graph=padded, label_mask=mask,
+                                           left_axis=labels.left_axis.astype(np.float32))
         result = fit.fit_skeleton(padded, self.bone_lengths, init, labelled, mask, self.options.fit)
         joints, code = jax.device_get((result.joints, result.result))
         return np.asarray(joints, dtype=np.float64), int(code)

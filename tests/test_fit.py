@@ -168,6 +168,24 @@ def test_initialisation_from_labels(frames):
     assert np.median(errs) < 0.06
 
 
+def test_left_axis_sets_the_initial_torso():
+    """Given the body's left (as match's legs' hinges give it), the initial shoulders and hips take
+    their sides from it, not from the hands' and feet's differences; the opposite axis swaps them."""
+    rng = np.random.default_rng(5)
+    girdle = [JOINT_INDEX[j] for j in ("ShoulderL", "ShoulderR", "HipL", "HipR")]
+    for _ in range(6):
+        pose = random_pose(rng)
+        sg = fit.sample_graph_from_joints(pose, noise=0.0, seed=1)
+        left = pose[JOINT_INDEX["HipL"]] - pose[JOINT_INDEX["HipR"]]
+        left = (left / np.linalg.norm(left)).astype(np.float32)
+        for graph in (None, sg.graph):
+            init = np.asarray(fit.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=left))
+            np.testing.assert_allclose(bone_lengths_of(init), TEMPLATE.bone_lengths, atol=1e-5)
+            assert joint_errors(init[girdle], pose[girdle]).max() < 0.06  # torso turned <= 0.15 rad
+            flipped = np.asarray(fit.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=-left))
+            assert joint_errors(flipped[girdle], pose[girdle]).min() > 0.1
+
+
 def test_missing_labels_and_no_graph_do_not_fail(frames):
     pose, sg, init = frames[0]
     mask = np.ones(7, bool)

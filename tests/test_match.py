@@ -783,6 +783,26 @@ def test_left_right_whichever_way_the_body_faces(arm_axis):
     assert swaps > 0  # the rule had something to correct
 
 
+def test_left_axis_is_the_bodys_left():
+    """``Labels.left_axis``, from the legs' hinges, points to the subject's left (the hip joints'
+    horizontal axis) whatever the facing, within 45 degrees; without the rule it is zero."""
+    from jaxskel import match
+
+    template = adult_template()
+    td = match.template_descriptors(template)
+    rng = np.random.default_rng(12)
+    for _ in range(12):
+        points = random_pose(template, rng)
+        positions, parent, _ = sample_tree(points, BODY_EDGES, "HeadTop", jitter=0.003, rng=rng)
+        graph = pad(positions, parent)
+        labels = match.label_graph(graph, td)
+        hips = (np.asarray(points["HipL"]) - np.asarray(points["HipR"]))[:2]
+        axis = labels.left_axis[:2]
+        assert abs(np.linalg.norm(labels.left_axis) - 1.0) < 1e-5
+        assert axis @ hips / (np.linalg.norm(axis) * np.linalg.norm(hips)) > np.cos(np.pi / 4)
+    np.testing.assert_array_equal(match.label_graph(graph, td, match.MatchOptions(left_right=False)).left_axis, 0.0)
+
+
 def test_head_found_by_the_hungarian_when_asked():
     from jaxskel import match
 
