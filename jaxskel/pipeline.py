@@ -74,10 +74,11 @@ class PipelineOptions:
     prune: PruneParams = PruneParams()
     match: match.MatchOptions = match.MatchOptions()
     # Scooped hulls of arms hanging by the torso have no upper arms: the girdle prior keeps the
-    # shoulders where the initialisation put them (see FitParams.girdle_prior_weight). A weight of 3
-    # halved the median shoulder error of every 70th Table 1 frame (143/92 mm -> 90/78 mm) but cost
-    # the hands and feet 1-6 mm, and pulled a foot (walk) and the head (chair) of the synthetic hard
-    # frames past 10 cm: 1 is kept.
+    # shoulders where the initialisation put them (see FitParams.girdle_prior_weight). On every 70th
+    # Table 1 frame a weight of 3 instead of 1 took the median shoulder error from 85/71 to 59/52 mm
+    # but cost the hands and feet 2-5 mm and all joints within 10 cm fell from 22.6 % to 21.2 % of
+    # frames; it also pulled a foot (walk) and the head (chair) of the synthetic hard frames of
+    # tests/test_robustness.py past 10 cm (measured before the legs' left axis). 1 is kept.
     fit: fit.FitParams = fit.FitParams(girdle_prior_weight=GIRDLE_PRIOR_WEIGHT)
     max_nodes: int = DEFAULT_MAX_NODES
 
