@@ -91,15 +91,17 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
 def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
-    from jaxskel.config import DataConfig, ExperimentConfig
+    from jaxskel.config import DataConfig, ExperimentConfig, build
     from jaxskel.skeleton import END_JOINTS
 
     cmu_dir = Path(cmu_dir) if cmu_dir else datasets.cmu_dir()
     if sequences is None:
         sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
     options = pipeline.PipelineOptions()
-    prune = {**dataclasses.asdict(options.prune), **(prune or {})}
-    options = dataclasses.replace(options, prune=pipeline.PruneParams(**prune))
+    # The config's own checks: an unknown key or a wrong type is a ConfigError naming ``prune.KEY``.
+    params = build(pipeline.PruneParams, {**dataclasses.asdict(options.prune), **(prune or {})}, None, "prune.")
+    prune = dataclasses.asdict(params)
+    options = dataclasses.replace(options, prune=params)
     methods = _methods()
     per_seq, frames_out = {}, []
     match_ms = {name: [] for name in methods}
@@ -213,15 +215,15 @@ def table(result: dict, method: str = "default") -> str:
 
 
 def _prune_overrides(items) -> dict:
-    from jaxskel.pipeline import PruneParams
+    """``--prune KEY=VALUE`` items as a mapping, the values read as YAML (as ``jaxskel run --set``)."""
+    import yaml
 
-    fields = {f.name: f.type for f in dataclasses.fields(PruneParams)}
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
-        if not sep or key not in fields:
-            raise SystemExit(f"--prune {item!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
-        out[key] = int(value) if fields[key] in (int, "int") else float(value)
+        if not sep:
+            raise SystemExit(f"--prune {item!r}: expected KEY=VALUE")
+        out[key] = yaml.safe_load(value)
     return out
 
 
@@ -236,7 +238,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.step < 1:
         parser.error("--step must be at least 1")
-    result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune))
+    from jaxskel.errors import ConfigError
+
+    try:
+        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune))
+    except ConfigError as err:
+        parser.error(f"--prune: {err}")
     for method in result["total"]:
         print(f"\n{method} ({result['definition']['methods'][method]}), match median "
               f"{result['match_ms_median'][method]:.2f} ms/frame")

@@ -529,9 +529,9 @@ _LABEL_OF_JOINT = {j: i for i, j in enumerate(_LABEL_JOINT.tolist())}
 # Bones of each limb and of the torso (for the per-limb costs of the initialisation's search).
 _LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
 _TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
-# The search: 12 bends per limb; without all four limb labels first the torso's turn about its up
-# axis (8 turns, each with the best of 4 bends per limb), then the fine bends for that turn and for
-# its half-turn flip.
+# The search: 12 bends per limb; with neither the legs' left axis nor all four limb labels, first
+# the torso's turn about its up axis (8 turns, each with the best of 4 bends per limb), then the
+# fine bends for that turn and for its half-turn flip.
 _N_YAW = 8
 _N_COARSE_BENDS = 4
 _N_BENDS = 12
@@ -674,13 +674,12 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
         pick = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
         return pair[pick], fine[jnp.argmin(limbs[pick], axis=0)]
 
-    # With both hands and both feet labelled, the labels' axis (whose sides the matcher decided) is
-    # kept: a search for the turn whose bones lie closest to the graph picks wrong turns on scooped
-    # hulls, where arms hanging by the torso lie near its nodes whichever side they start from (on
-    # every 70th frame of the Table 1 sequences: initial shoulders 13 cm from ground truth with the
-    # search, 8 cm with the labels' axis, and all joints within 10 cm after the fit in 12 % against
-    # 18 % of frames). With a limb label missing the axis rests on one pair (crossed legs turn it),
-    # and the search decides.
+    # With the legs' left axis, or with both hands and both feet labelled, that axis is kept: a
+    # search for the turn whose bones lie closest to the graph picks wrong turns on scooped hulls,
+    # where arms hanging by the torso lie near its nodes whichever side they start from (on every
+    # 70th frame of the Table 1 sequences, initial shoulders were 13 cm from ground truth with the
+    # search, 8 cm with the hands' and feet's axis, 5.5 cm with the legs' axis). With neither, the
+    # axis rests on one pair of labels (crossed legs turn it), and the search decides.
     sided = jnp.all(mask[_LIMB_END_LABELS]) | hinged
     lat, bends = jax.lax.cond(sided, labels_axis, searched_axis)
     lat = jnp.where(have_graph, lat, lat0)
