@@ -133,27 +133,34 @@ def _min2(x, y, gamma):
     return -gamma * jnp.logaddexp(-x / gamma, -y / gamma)
 
 
-# Prefix minima of up to this many entries use one masked (n x n) reduction (few large fused
-# kernels, fast for the short rows of D); longer sequences use an associative scan.
+# Hard prefix minima of up to this many entries are a running minimum unrolled row by row: each
+# step is one small elementwise op over the whole batch, several times faster on XLA CPU than an
+# (n x n) masked reduction or a scan (min is exact, so every method gives the same bits). Soft
+# minima of up to _TRIANGLE_MAX entries use the masked reduction; longer sequences a scan.
+_RUNNING_MAX = 16
 _TRIANGLE_MAX = 64
 _UNROLL_COLUMNS = 16
 
 
-def _prefix_min(v: Float[Array, "A"], gamma) -> Float[Array, "A"]:
-    """out[i] = (soft) min of v[0..i]."""
+def _prefix_min(v: Float[Array, "A *batch"], gamma) -> Float[Array, "A *batch"]:
+    """out[i] = (soft) min of v[0..i], along the first axis (the trailing axes are a batch)."""
     n = v.shape[0]
-    if n <= _TRIANGLE_MAX:
-        lower = jnp.arange(n)[None, :] <= jnp.arange(n)[:, None]
-        masked = jnp.where(lower, v[None, :], jnp.inf)
-        if gamma is None:
-            return jnp.min(masked, axis=1)
-        return -gamma * jax.nn.logsumexp(-masked / gamma, axis=1)
     if gamma is None:
+        if n <= _RUNNING_MAX:
+            out = [v[0]]
+            for i in range(1, n):
+                out.append(jnp.minimum(out[-1], v[i]))
+            return jnp.stack(out)
         return jax.lax.cummin(v, axis=0)
+    if n <= _TRIANGLE_MAX:  # reduced along the last axis, so the sums keep their float order
+        lower = jnp.arange(n)[None, :] <= jnp.arange(n)[:, None]
+        last = jnp.moveaxis(v, 0, -1)[..., None, :]
+        masked = jnp.where(lower.reshape((1,) * (v.ndim - 1) + (n, n)), last, jnp.inf)
+        return jnp.moveaxis(-gamma * jax.nn.logsumexp(-masked / gamma, axis=-1), -1, 0)
     return -gamma * jax.lax.cumlogsumexp(-v / gamma, axis=0)
 
 
-def _dtw_table(local: Float[Array, "A B"], gamma) -> Float[Array, "A+1 B+1"]:
+def _dtw_table(local: Float[Array, "A B *batch"], gamma) -> Float[Array, "A+1 B+1 *batch"]:
     """The whole matrix W of eqs. 2-3 for a local cost matrix ``local[i, j] = c(a_i, b_j)``.
 
     Column by column: with ``q_i = min(W(i-1, j-1), W(i, j-1))`` the recurrence down a column is
@@ -161,12 +168,17 @@ def _dtw_table(local: Float[Array, "A B"], gamma) -> Float[Array, "A+1 B+1"]:
     P_{k-1})`` with ``P`` the prefix sums of ``c_.j``: one vectorised prefix minimum per column
     instead of a cell-by-cell loop. The soft minimum (log-sum-exp) is associative too, so soft-DTW
     uses the same identity. (Differences of prefix sums cost ~1e-7 relative in float32.)
+
+    Trailing axes of ``local`` are a batch of independent tables: the sequence axes lead so that
+    every step works on contiguous rows of the whole batch (vmap would put them last, where XLA
+    CPU's small strided loops are several times slower).
     """
-    n_a, n_b = local.shape
-    inf = jnp.full((1,), jnp.inf, local.dtype)
+    n_a, n_b, batch = local.shape[0], local.shape[1], local.shape[2:]
+    inf = jnp.full((1,) + batch, jnp.inf, local.dtype)
     lower = (jnp.arange(n_a)[None, :] <= jnp.arange(n_a)[:, None]).astype(local.dtype)
-    sums = jnp.matmul(lower, local, precision=_HIGHEST)  # P_i per column (XLA CPU cumsum is slow)
-    column_0 = jnp.concatenate([jnp.zeros((1,), local.dtype), jnp.full((n_a,), jnp.inf, local.dtype)])
+    # P_i per column (XLA CPU cumsum is slow), as one (n_a, n_a) x (n_a, everything else) product.
+    sums = jnp.matmul(lower, local.reshape(n_a, -1), precision=_HIGHEST).reshape(local.shape)
+    column_0 = jnp.concatenate([jnp.zeros((1,) + batch, local.dtype), jnp.full((n_a,) + batch, jnp.inf, local.dtype)])
     column_1 = jnp.concatenate([inf, sums[:, 0]])  # W(i, 1): only the path straight down
 
     def column(previous, inputs):
@@ -180,8 +192,8 @@ def _dtw_table(local: Float[Array, "A B"], gamma) -> Float[Array, "A+1 B+1"]:
         for j in range(1, n_b):
             columns.append(column(columns[-1], (local[:, j], sums[:, j]))[0])
         return jnp.stack(columns, axis=1)
-    _, rest = jax.lax.scan(column, column_1, (local[:, 1:].T, sums[:, 1:].T))
-    return jnp.concatenate([column_0[None, :], column_1[None, :], rest], axis=0).T
+    _, rest = jax.lax.scan(column, column_1, (jnp.moveaxis(local[:, 1:], 1, 0), jnp.moveaxis(sums[:, 1:], 1, 0)))
+    return jnp.moveaxis(jnp.concatenate([column_0[None], column_1[None], rest], axis=0), 0, 1)
 
 
 def _dtw_value(a, b, a_len, b_len, cost_fn, cost_param, gamma):
@@ -549,20 +561,24 @@ def template_descriptors(
 # The cost matrix C (eq. 4)
 
 
-def _cost_matrix(end_matrix, count, rows, cost, cost_param, gamma):
+def _cost_matrices(matrices, count, rows, cost, cost_param, gamma):
+    """C of eq. 4 for a batch: ``matrices`` (K, N, N) against the template ``rows`` (K, 5, 5)."""
     cost_fn = resolve_cost(cost)
-    end_matrix = jnp.asarray(end_matrix, jnp.float32)
+    matrices = jnp.asarray(matrices, jnp.float32)
     count = jnp.asarray(count, jnp.int32)
     cost_param = jnp.asarray(cost_param, jnp.float32)
     gamma = None if gamma is None else jnp.asarray(gamma, jnp.float32)
-    n_template = rows.shape[0]
+    # local[a, b, k, i, j] = c(D_k[i, a], D'_k[j, b]): row i of D warped against template row j.
+    graph_rows = jnp.transpose(matrices, (2, 0, 1))[:, None, :, :, None]
+    template_rows = jnp.transpose(rows, (2, 0, 1))[None, :, :, None, :]
+    local = cost_fn(graph_rows, template_rows, cost_param)
+    costs = _dtw_table(local, gamma)[count, -1]  # W(count, 5): the whole template row is matched
+    real = jnp.arange(matrices.shape[1]) < count
+    return jnp.where(real[None, :, None], costs, jnp.inf)
 
-    def one(a, b):
-        return _dtw_value(a, b, count, n_template, cost_fn, cost_param, gamma)
 
-    costs = jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None))(end_matrix, rows)
-    real = jnp.arange(end_matrix.shape[0]) < count
-    return jnp.where(real[:, None], costs, jnp.inf)
+def _cost_matrix(end_matrix, count, rows, cost, cost_param, gamma):
+    return _cost_matrices(jnp.asarray(end_matrix, jnp.float32)[None], count, rows[None], cost, cost_param, gamma)[0]
 
 
 _cost_matrix_jit = jax.jit(_cost_matrix, static_argnames=("cost",))
@@ -660,11 +676,9 @@ def _stage_one(graph, template, max_end_nodes, root_always_end, normalize_scale,
     if normalize_scale:
         batch, factors = jnp.concatenate([matrices, matrices[:1]]), jnp.concatenate([factors, scales[:1]])
 
-    def one(d, scale):
-        rows = template.rows * scale
-        return _cost_matrix(d, geo.count, rows, cost, cost_param, gamma), _null_costs(rows, cost, cost_param)
-
-    costs, null = jax.vmap(one)(batch, factors)
+    rows = template.rows[None] * factors[:, None, None]
+    costs = _cost_matrices(batch, geo.count, rows, cost, cost_param, gamma)
+    null = jax.vmap(lambda r: _null_costs(r, cost, cost_param))(rows)
     # Back to slot order: row s of C is end node end_nodes[s] whatever the hypothesis. Infinite
     # costs travel as NaN: a soft-DTW cost may be negative, so no negative sentinel will do.
     order_all = jnp.concatenate([order, order[:1]]) if normalize_scale else order
