@@ -15,8 +15,14 @@ medians, never means):
   Gauss-Newton, dogleg): ms per frame, median steps, frames with a joint more than 5 cm off, median error.
 - ``scipy_lm_ms``: peer, SciPy's MINPACK Levenberg-Marquardt (``least_squares(method="lm")``) on the
   same residuals (jitted JAX residual and Jacobian called from SciPy).
+- ``cmu``, with ``--source cmu`` (needs the CMU data): the same fit on what the pipeline hands it on
+  real frames, two of each Table 1 sequence (the paper's 10-camera ring, the NumPy reference carve,
+  scoop, prune, match with the pipeline's options, the initialisation from the labels): ``ms``
+  (:func:`jaxskel.fit.fit_skeleton` with the pipeline's ``FitParams``), ``init_ms``, median
+  ``n_steps`` and ``median_error_mm`` against the mocap joints. Real graphs are noisier than the
+  synthetic ones and their fits take more steps.
 
-Run ``python benchmarks/bench_fit.py [--quick] [--out FILE]``.
+Run ``python benchmarks/bench_fit.py [--quick] [--source synthetic|cmu] [--out FILE]``.
 """
 
 from __future__ import annotations
@@ -119,7 +125,72 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int):
     return solve
 
 
-def run(quick: bool = False) -> dict:
+def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
+    """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
+    ``init``, ``labelled``, ``mask``, ``left_axis``, mocap ``truth``), for frames labelled ``ok``."""
+    from jaxskel import camera, carve, datasets, match, mocap, pipeline, render, skeleton
+    from jaxskel.graph import prune_graph
+    from jaxskel.grid import GridSpec
+    from jaxskel.scoop import scoop_skeleton
+
+    options = pipeline.PipelineOptions()
+    out = []
+    for seq in datasets.TABLE1_SEQUENCES:
+        skel, motion = mocap.load_cmu_trial(datasets.cmu_dir(), seq)
+        positions, names = mocap.forward_kinematics(skel, motion)
+        template = skeleton.template_from_asf(skel)
+        descriptors = match.template_descriptors(template)
+        truth = skeleton.cmu_joints(positions, names)
+        for f in np.linspace(0, len(positions) - 1, n_per_sequence + 2)[1:-1].astype(int):
+            root = positions[f, 0, :2]
+            rig = camera.ring_rig(center_xy=tuple(root), target=(float(root[0]), float(root[1]), camera.RING_TARGET[2]))
+            grid = GridSpec().centered_at(root, 0.0)
+            occupancy = carve.carve_hull_numpy(render.render_silhouettes(rig, positions[f], names), rig, grid)
+            graph = prune_graph(scoop_skeleton(occupancy, grid, options.scoop).graph, **vars(options.prune))
+            if graph.n_nodes > options.max_nodes:
+                continue
+            padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
+            labels = match.label_graph(padded, descriptors, options.match)
+            if labels.status != "ok":
+                continue
+            labelled, mask, init = pipeline.fit_inputs(padded, labels, template)
+            out.append({"name": f"{seq}@{f}", "graph": padded, "template": template, "init": init,
+                        "labelled": jnp.asarray(labelled), "mask": jnp.asarray(mask),
+                        "left_axis": labels.left_axis.astype(np.float32), "truth": truth[f]})
+    return out
+
+
+def run_cmu(quick: bool = False) -> dict:
+    """The fit on real pipeline inputs (:func:`cmu_frames`): ms per frame, steps, error."""
+    from jaxskel import pipeline
+
+    frames = cmu_frames(1 if quick else 2)
+    params = pipeline.PipelineOptions().fit
+
+    def fit_frame(i):
+        f = frames[i]
+        return fit.fit_skeleton(f["graph"], f["template"], f["init"], f["labelled"], f["mask"], params)
+
+    def init_frame(i):
+        f = frames[i]
+        return fit.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"])
+
+    ms = _frames_ms({"fit": fit_frame, "init": init_frame}, len(frames), 3 if quick else 5)
+    results = [fit_frame(i) for i in range(len(frames))]
+    errors = np.concatenate([np.linalg.norm(np.asarray(r.joints) - f["truth"], axis=1) for r, f in zip(results, frames)])
+    return {
+        "ms": ms["fit"],
+        "init_ms": ms["init"],
+        "n_steps": float(np.median([int(r.n_steps) for r in results])),
+        "not_successful": int(sum(int(r.result) != 0 for r in results)),
+        "median_error_mm": 1e3 * float(np.median(errors)),
+        "frames": len(frames),
+        "graph_nodes_median": float(np.median([int(np.sum(f["graph"].mask)) for f in frames])),
+        "padded_sizes": sorted({int(f["graph"].positions.shape[0]) for f in frames}),
+    }
+
+
+def run(quick: bool = False, source: str = "synthetic") -> dict:
     n_frames = 8 if quick else 16
     reps = 3 if quick else 4
     template, poses, graphs, labelled, inits = make_frames(n_frames)
@@ -174,21 +245,29 @@ def run(quick: bool = False) -> dict:
     }
     if "scipy_lm" in frame_ms:
         out["scipy_lm_ms"] = frame_ms["scipy_lm"]
+    if source == "cmu":
+        out["cmu"] = run_cmu(quick)
     return out
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames, default solver only")
+    parser.add_argument("--source", choices=("synthetic", "cmu"), default="synthetic",
+                        help="cmu: also time the fit on real pipeline inputs (needs the CMU data)")
     parser.add_argument("--out", type=Path, help="write the JSON entry here")
     args = parser.parse_args(argv)
-    result = run(quick=args.quick)
+    result = run(quick=args.quick, source=args.source)
     print(f"{'':34s}{'ms/frame':>10s}{'steps':>8s}{'failed':>8s}{'median mm':>11s}")
     for name, r in result["solvers"].items():
         print(f"{name:34s}{r['ms']:10.3f}{r['n_steps']:8.1f}{r['failed_frames']:8d}{r['median_error_mm']:11.2f}")
     for key in ("jaxskel_ms", "batched_ms", "mapped_ms", "init_ms", "scipy_lm_ms"):
         if key in result:
             print(f"{key:34s}{result[key]:10.3f}")
+    if "cmu" in result:
+        c = result["cmu"]
+        print(f"{'cmu (real pipeline inputs)':34s}{c['ms']:10.3f}{c['n_steps']:8.1f}{c['not_successful']:8d}"
+              f"{c['median_error_mm']:11.2f}   init {c['init_ms']:.3f} ms, {c['frames']} frames")
     if args.out:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
 

@@ -1,8 +1,9 @@
 """Speed of the whole estimator on frames of a real CMU sequence at the paper's settings.
 
 10 cameras at 640 x 480, the 96 x 96 x 128 grid of 15 mm, frames of 13_29 (jumping jacks, twists,
-squats) rendered once up front; the estimator is compiled on the first frame, then each frame is
-timed end to end (carve -> scoop -> prune -> match -> fit), single stream, one frame at a time.
+squats) rendered once up front. A first pass over all frames compiles every padded graph size they
+need; then each frame is timed end to end (carve -> scoop -> prune -> match -> fit), single
+stream, one frame at a time.
 Reports the median total and the median of each stage. Falls back to the built-in walk, and says so,
 when the CMU data are not there.
 
@@ -44,7 +45,8 @@ def frames_of(sequence: str = SEQUENCE, n_frames: int = 40):
 def run(quick: bool = False) -> dict:
     rig, template, silhouettes, label = frames_of(n_frames=15 if quick else 40)
     estimator = pipeline.PoseEstimator(rig, template)
-    estimator(silhouettes[0])  # compile
+    for frame in silhouettes:  # compile (once per padded graph size the frames need)
+        estimator(frame)
     totals, stages, statuses = [], {s: [] for s in pipeline.STAGES}, []
     for frame in silhouettes:
         start = time.perf_counter()

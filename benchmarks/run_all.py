@@ -35,7 +35,7 @@ def _inputs(stage: str) -> dict:
     from jaxskel import datasets
 
     cmu = datasets.cmu_dir(required=False)
-    if stage == "scoop" and cmu is not None and cmu.is_dir():
+    if stage in ("scoop", "fit") and cmu is not None and cmu.is_dir():
         return {"source": "cmu"}
     return {}
 

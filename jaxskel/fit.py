@@ -103,9 +103,14 @@ class FitParams(eqx.Module):
       the fit although the initialisation had them within ~3 cm). It biases the girdle towards the
       initialisation, so it is off for graphs that do show the upper arms.
     - ``norm_weight`` (0.1): weight of the ``|v_b| - 1`` gauge residuals (no effect on the joints).
-    - ``rtol`` (3e-3), ``atol`` (3e-4 m): optimistix's termination tolerances (on the parameters
-      and on the residuals). The defaults stop within 0.3 mm of a tightly converged solve
-      (measured on noisy synthetic graphs) in 6 steps instead of 7-10.
+    - ``rtol`` (3e-2), ``atol`` (3e-3 m): optimistix's termination tolerances (on the parameters
+      and on the residuals). On real graphs Gauss-Newton converges only linearly (large residuals
+      remain: arms without graph edges, the girdle prior), and the last steps creep along flat
+      directions that do not bring the joints closer to the truth. Measured on 134 pipeline frames
+      of the Table 1 sequences against the mocap joints: 3e-3 / 3e-4 took 14 steps (median; 27 at
+      the 90th percentile) for a median joint error of 42.2 mm, 1e-2 / 1e-3 10 steps and 42.2 mm,
+      3e-2 / 3e-3 8 steps (15) and 41.7 mm; a tight solve (1e-6) took 46 steps for 42.2 mm. On
+      synthetic graphs 3e-2 stops within 1.1 mm of the tight solve.
     - ``samples_per_bone`` (static, 5): sample points per bone, at ``(k + 0.5) / K`` of its length.
     - ``candidates_per_bone`` (static, 32): graph edges nearest to each bone of the initial pose
       among which its samples look for their nearest edge (at most ``M``).
@@ -125,8 +130,8 @@ class FitParams(eqx.Module):
     huber_delta: Real[ArrayLike, ""] = 0.05
     girdle_prior_weight: Real[ArrayLike, ""] = 0.0
     norm_weight: Real[ArrayLike, ""] = 0.1
-    rtol: Real[ArrayLike, ""] = 3e-3
-    atol: Real[ArrayLike, ""] = 3e-4
+    rtol: Real[ArrayLike, ""] = 3e-2
+    atol: Real[ArrayLike, ""] = 3e-3
     samples_per_bone: int = eqx.field(static=True, default=5)
     candidates_per_bone: int = eqx.field(static=True, default=32)
     branches: bool = eqx.field(static=True, default=True)
@@ -473,7 +478,9 @@ def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, par
     k = params.samples_per_bone
 
     def residuals(y, a):
-        return _residual_parts(y, a, k)[2]
+        # One flat vector, not a tuple of four: optimistix maps every operation over the residual's
+        # leaves, and each leaf is a separate XLA kernel on CPU (one leaf measured ~10% faster).
+        return jnp.concatenate(_residual_parts(y, a, k)[2])
 
     sol = optx.least_squares(
         residuals, _make_solver(params), y0, args,

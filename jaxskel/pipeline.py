@@ -58,13 +58,36 @@ class PruneParams:
     min_end_nodes: int = 5
 
 
+# Pruned graphs of whole bodies have ~45 nodes (134 Table 1 frames: median 46, at most 61), so
+# padding every graph to ``max_nodes`` = 256 made matching (M x M geodesics) and the fit's
+# candidate search work on 5x more rows than there are nodes. A few fixed sizes keep the number
+# of compilations small (one per size and stage).
+SMALLEST_PADDED_SIZE = 64
+
+
+def padded_sizes(max_nodes: int) -> tuple[int, ...]:
+    """The padded graph sizes the estimator compiles for: 64, 128, ... doubling below ``max_nodes``,
+    then ``max_nodes`` itself."""
+    sizes, size = [], SMALLEST_PADDED_SIZE
+    while size < max_nodes:
+        sizes.append(size)
+        size *= 2
+    return tuple(sizes) + (int(max_nodes),)
+
+
+def padded_size(n_nodes: int, max_nodes: int) -> int:
+    """The smallest of :func:`padded_sizes` that holds ``n_nodes`` nodes (``n_nodes <= max_nodes``)."""
+    return next(size for size in padded_sizes(max_nodes) if size >= n_nodes)
+
+
 @dataclasses.dataclass(frozen=True)
 class PipelineOptions:
     """Everything the estimator needs besides the rig and the template.
 
     ``grid_shape``/``voxel_size``: the fine grid (paper: 96 x 96 x 128 of 15 mm). ``carve``: keyword
     arguments of :func:`jaxskel.carve.make_carver`. ``scoop``, ``prune``, ``match``, ``fit``: each
-    stage's parameters. ``max_nodes``: the padded graph size (static).
+    stage's parameters. ``max_nodes``: the largest padded graph size; each graph is padded to the
+    smallest of :func:`padded_sizes` that holds it (static: one compilation per size).
     """
 
     grid_shape: tuple[int, int, int] = PAPER_SHAPE
@@ -133,10 +156,10 @@ class GraphEstimate:
 
     ``carved``: the :class:`jaxskel.carve.CarveResult`; ``scooped``: the
     :class:`jaxskel.scoop.ScoopResult` (None when the carve was empty); ``graph``: the pruned
-    :class:`jaxskel.graph.SkeletalGraph` (None without voxels); ``padded``: ``graph.to_padded(max_nodes)``
-    (None without a graph or when it has more than ``max_nodes`` nodes); ``status``: the pipeline's
-    name for what the frame shows so far (``ok``, ``empty``, ``outside_grid``, ``extra_volume``,
-    ``too_many_nodes``).
+    :class:`jaxskel.graph.SkeletalGraph` (None without voxels); ``padded``: the graph padded to
+    :func:`padded_size` rows (None without a graph or when it has more than ``max_nodes`` nodes);
+    ``status``: the pipeline's name for what the frame shows so far (``ok``, ``empty``,
+    ``outside_grid``, ``extra_volume``, ``too_many_nodes``).
     """
 
     carved: carve.CarveResult
@@ -200,7 +223,7 @@ class PoseEstimator:
         graph = prune_graph(scooped.graph, **dataclasses.asdict(opts.prune))
         if graph.n_nodes > opts.max_nodes:
             return GraphEstimate(carved, scooped, graph, None, "too_many_nodes" if status == "ok" else status)
-        return GraphEstimate(carved, scooped, graph, graph.to_padded(opts.max_nodes), status)
+        return GraphEstimate(carved, scooped, graph, graph.to_padded(padded_size(graph.n_nodes, opts.max_nodes)), status)
 
     def _from_occupancy(self, carved: carve.CarveResult, start: float, t_carve: float) -> PoseEstimate:
         opts = self.options
@@ -235,14 +258,21 @@ class PoseEstimator:
         return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scoop_status, fit_result=code)
 
     def _fit(self, padded: PaddedGraph, labels: match.Labels) -> tuple[np.ndarray, int]:
-        positions = labels.positions(padded)
-        mask = labels.nodes >= 0
-        labelled = np.where(mask[:, None], positions, 0.0).astype(np.float32)
-        init = fit.init_joints_from_labels(labelled, self.template, graph=padded, label_mask=mask,
-                                           left_axis=labels.left_axis.astype(np.float32))
+        labelled, mask, init = fit_inputs(padded, labels, self.template)
         result = fit.fit_skeleton(padded, self.bone_lengths, init, labelled, mask, self.options.fit)
         joints, code = jax.device_get((result.joints, result.result))
         return np.asarray(joints, dtype=np.float64), int(code)
+
+
+def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template):
+    """What the fit of one frame starts from: the labelled positions (7, 3) (zero where a label is
+    missing), the label mask (7,) and the initial joints (15, 3) from the labels."""
+    positions = labels.positions(padded)
+    mask = labels.nodes >= 0
+    labelled = np.where(mask[:, None], positions, 0.0).astype(np.float32)
+    init = fit.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
+                                       left_axis=labels.left_axis.astype(np.float32))
+    return labelled, mask, init
 
 
 _CACHE: dict = {}

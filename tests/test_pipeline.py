@@ -100,3 +100,26 @@ def test_estimate_command_on_the_real_four_camera_scene(silhouettes_dir, tmp_pat
     assert np.argmax(joints[:, 2]) == JOINT_INDEX["Head"]
     assert joints[JOINT_INDEX["FootL"], 2] < 0.2 and joints[JOINT_INDEX["FootR"], 2] < 0.2
     assert (tmp_path / "joints.csv").is_file() and (tmp_path / "figures" / "frame0.png").is_file()
+
+
+def test_padded_sizes_are_powers_of_two_from_64_then_max_nodes():
+    assert pipeline.padded_sizes(256) == (64, 128, 256)
+    assert pipeline.padded_sizes(300) == (64, 128, 256, 300)
+    assert pipeline.padded_sizes(40) == (40,)
+    assert [pipeline.padded_size(n, 256) for n in (1, 64, 65, 128, 129, 256)] == [64, 64, 128, 128, 256, 256]
+
+
+def test_labels_and_fit_do_not_depend_on_the_padded_size(walk):
+    # The estimator pads each graph to the smallest size that holds it; padding rows are masked,
+    # so the same graph padded to max_nodes must give the same labels and joints.
+    from jaxskel import match
+
+    estimator, rig, positions, names, _ = walk
+    staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[45], names))
+    small, full = staged.padded, staged.graph.to_padded(256)
+    assert small.positions.shape[0] == pipeline.padded_size(staged.graph.n_nodes, 256) < 256
+    labels = [match.label_graph(g, estimator.descriptors, estimator.options.match) for g in (small, full)]
+    np.testing.assert_array_equal(labels[0].nodes, labels[1].nodes)
+    assert labels[0].status == labels[1].status == "ok"
+    joints = [estimator._fit(g, lab)[0] for g, lab in zip((small, full), labels)]
+    np.testing.assert_allclose(joints[0], joints[1], atol=1e-4)
