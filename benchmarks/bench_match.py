@@ -142,7 +142,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
         return match._stage_one_jit(graph, td, options.max_end_nodes, options.root_always_end,
                                     options.normalize_scale, options.cost, param, gamma, n_hyp)
 
-    geo, scales, packed = stage_one()
+    geo, _, packed = stage_one()
     stage_one_us = _median_us(lambda: jax.block_until_ready(stage_one()), repeats)
     count = int(geo.count)
     costs = np.asarray(packed[: options.max_end_nodes * 5], np.float64).reshape(-1, 5)[:count]

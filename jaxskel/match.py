@@ -381,7 +381,8 @@ def _graph_geodesics(graph: PaddedGraph, max_end_nodes: int, root_always_end: bo
 
     n = max_end_nodes
     priority = jnp.where(is_end, jnp.where(index == 0, jnp.inf, branch_length), -jnp.inf)
-    kept = jnp.argsort(-priority, stable=True)[:n] if n <= m else jnp.argsort(-priority, stable=True)
+    # top_k keeps the lower index first among equals, as a stable sort does; XLA CPU sorts are slow.
+    kept = jax.lax.top_k(priority, min(n, m))[1].astype(jnp.int32)
     kept_mask = is_end[kept]
     key = jnp.where(kept_mask, depth[kept], jnp.inf)
     order = jnp.argsort(key, stable=True)
@@ -693,7 +694,9 @@ def _stage_one(graph, template, max_end_nodes, root_always_end, normalize_scale,
         jnp.where(geo.end_mask, geo.depth[jnp.maximum(geo.end_nodes, 0)], 0.0),
         template.distances[0], geo.end_matrix.ravel(), order.astype(jnp.float32).ravel(),
     ])
-    return geo, scales, packed
+    # The graph's positions and mask come back as device arrays for stage three (cheaper than
+    # copying the host's arrays again).
+    return geo, (jnp.asarray(graph.positions, jnp.float32), jnp.asarray(graph.mask, bool)), packed
 
 
 _stage_one_jit = jax.jit(_stage_one, static_argnames=("max_end_nodes", "root_always_end", "normalize_scale", "cost",
@@ -724,18 +727,19 @@ def _hungarian(costs: np.ndarray, count: int, head_row: int | None) -> tuple[np.
     if count <= 0:
         return assign, 0.0
     rows_free = np.arange(count)
-    cols_free = np.arange(n_joints)
+    first_col = 0
     if head_row is not None and 0 <= head_row < count:
         assign[0] = head_row
-        rows_free = rows_free[rows_free != head_row]
-        cols_free = cols_free[1:]
+        rows_free = np.arange(count - 1)
+        rows_free[head_row:] += 1
+        first_col = 1
     if rows_free.size:
-        block = costs[np.ix_(rows_free, cols_free)]
+        block = costs[rows_free, first_col:]
         block = np.where(np.isfinite(block), block, 1e30)
         rows, cols = linear_sum_assignment(block)
-        assign[cols_free[cols]] = rows_free[rows]
-    matched = assign >= 0
-    total = float(np.sum(costs[assign[matched], np.flatnonzero(matched)]))
+        assign[cols + first_col] = rows_free[rows]
+    matched = np.flatnonzero(assign >= 0)
+    total = float(np.sum(costs[assign[matched], matched]))
     return assign, total
 
 
@@ -821,6 +825,23 @@ def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None) -> i
 _HEAD, _HAND_L, _HAND_R, _FOOT_L, _FOOT_R = range(5)
 
 
+def _argmin(x, axis):
+    """jnp.argmin (the first index of the minimum) as two plain reductions: XLA CPU runs the
+    variadic (value, index) reduction of argmin several times slower. A NaN counts as the minimum.
+
+    Only for ``x`` made of single-rounding ops (gathers, +, -, abs): XLA may compute ``x`` once per
+    fusion, and products that it contracts into multiply-adds in one fusion but not in another
+    would differ in their last bit between the two reductions (eq. 6's squared distances do)."""
+    x = jnp.where(jnp.isnan(x), -jnp.inf, x)
+    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis % x.ndim)
+    return jnp.min(jnp.where(x == jnp.min(x, axis=axis, keepdims=True), index, x.shape[axis]), axis=axis)
+
+
+def _argmax(x, axis):
+    """jnp.argmax as :func:`_argmin` does it."""
+    return _argmin(jnp.where(jnp.isnan(x), -jnp.inf, -x), axis)
+
+
 class _RootedAt(NamedTuple):
     """The tree seen from another node, the head, as its root: depths for all nodes, ancestor sets
     for a few (see :meth:`rows`). On a tree, ``k`` lies on the path from ``v`` to the head when it is
@@ -836,7 +857,7 @@ class _RootedAt(NamedTuple):
         a = self.ancestors[v]
         lead = (1,) * (a.ndim - 1) + (-1,)  # explicit broadcasting (no implicit rank promotion)
         above = self.above.reshape(lead)
-        lca = jnp.argmax(jnp.where(a & above, self.depth0.reshape(lead), -1.0), axis=-1)
+        lca = _argmax(jnp.where(a & above, self.depth0.reshape(lead), -1.0), axis=-1)
         return (a ^ above) | (jnp.arange(a.shape[-1]).reshape(lead) == lca[..., None])
 
 
@@ -873,7 +894,7 @@ def _interior_nodes(geo: Geodesics, mask, assign, interior, tree: _RootedAt, han
     on_paths = jnp.any(tree.rows(jnp.maximum(ends, 0)) & present[:, None], axis=0)
     candidate = mask & jnp.where(jnp.any(present), on_paths, True)
     score = jnp.where(candidate[:, None], score, jnp.inf)
-    best = jnp.argmin(score, axis=0).astype(jnp.int32)
+    best = jnp.argmin(score, axis=0).astype(jnp.int32)  # not _argmin: the score has products
     return best[0], best[1]
 
 
@@ -889,10 +910,10 @@ def _limb_points(tree: _RootedAt, nodes, references, offsets):
     the shoulder (arms) or hip (legs), wherever the graph's branch node lies."""
     depth = tree.depth
     own = tree.rows(nodes)  # (K, M)
-    top = jnp.argmax(jnp.where(own & tree.rows(references), depth[None, :], -1.0), axis=1)
+    top = _argmax(jnp.where(own & tree.rows(references), depth[None, :], -1.0), axis=1)
     on_path = own & ~tree.rows(top)
     score = jnp.where(on_path, jnp.abs(depth[None, :] - depth[top][:, None] - offsets[:, None]), jnp.inf)
-    return jnp.where(jnp.any(on_path, axis=1), jnp.argmin(score, axis=1), nodes), top
+    return jnp.where(jnp.any(on_path, axis=1), _argmin(score, axis=1), nodes), top
 
 
 def _swap(assign, first, second, do):
@@ -926,7 +947,7 @@ def _stage_three(graph, geo: Geodesics, template: TemplateDescriptors, scale, as
         target = depth[feet][:, None] - template.leg_marks[None, :]  # (2, 3)
         score = jnp.abs(depth[None, None, :] - target[:, :, None])  # (2, 3, M)
         feet_paths = tree.rows(feet)  # (2, M)
-        marks = jnp.argmin(jnp.where(feet_paths[:, None, :], score, jnp.inf), axis=2)  # ankle, knee, hip
+        marks = _argmin(jnp.where(feet_paths[:, None, :], score, jnp.inf), axis=2)  # ankle, knee, hip
         ankle, knee, hip = positions[marks[:, 0]], positions[marks[:, 1]], positions[marks[:, 2]]
         shin = ankle - knee
         hinge = jnp.cross(positions[feet] - ankle, shin) + jnp.cross(knee - hip, shin)  # (2, 3)
@@ -942,7 +963,7 @@ def _stage_three(graph, geo: Geodesics, template: TemplateDescriptors, scale, as
         # is measured from the path to the pelvis and compared with that node on the midline.
         limbs = node[1:5]
         partner = jnp.array([1, 0, 3, 2])
-        crotch = jnp.argmax(jnp.where(feet_paths[0] & feet_paths[1], depth, -1.0))
+        crotch = _argmax(jnp.where(feet_paths[0] & feet_paths[1], depth, -1.0), axis=0)
         trunk = jnp.where(both_feet, crotch, pelvis)
         torso = jnp.stack([pelvis] * 4)
         references = jnp.where(present[1:5][partner], limbs[partner], torso)
@@ -1236,7 +1257,7 @@ def label_graph(
     gamma = None if options.gamma is None else float(options.gamma)
     n_slots = options.max_end_nodes
     n_hyp = min(options.head_candidates, n_slots)
-    geo, _, packed = _stage_one_jit(
+    geo, (positions, mask), packed = _stage_one_jit(
         graph, template, n_slots, options.root_always_end, options.normalize_scale, options.cost,
         float(options.cost_param), gamma, n_hyp,
     )
@@ -1245,7 +1266,10 @@ def label_graph(
     n_costs = n_hyp + 1 if options.normalize_scale else n_hyp
     sizes = (n_costs * n_slots * n_joints, n_joints, n_joints, 3, n_hyp, n_slots, n_slots, n_joints, n_slots * n_slots,
              n_hyp * n_slots)
-    parts = np.split(packed, np.cumsum(sizes)[:-1])
+    parts, start = [], 0
+    for size in sizes:  # slices: np.split costs more than the rest of this unpacking
+        parts.append(packed[start:start + size])
+        start += size
     costs_all, null_h, null_root, (count, num_end, valid), scales, ends_h, _, head_distances, end_matrix, orders = parts
     count, num_end, valid = int(count), int(num_end), int(valid)
     ends_h = ends_h.astype(np.int64)[:count]
@@ -1287,9 +1311,13 @@ def label_graph(
     from_head = end_matrix[head_slot] if count else np.zeros(0)
     rejected = _reject(costs_h, assign, null_h, options.reject_ratio, from_head, head_distances * scale_h,
                        options.reject_depth, options.head_is_root)
+    # Stage three reads a few of the fields; None leaves the others out of the call (every array
+    # passed costs dispatch time), and the graph's arrays go in as stage one's device copies.
     result = np.asarray(jax.device_get(_stage_three_packed_jit(
-        graph, geo, template, np.float32(scale_h), assign.astype(np.int32), options.left_right, options.arm_axis,
-        options.arm_anchor, options.interior_hands,
+        PaddedGraph(positions, None, mask, None),
+        Geodesics(geo.depth, geo.ancestors, geo.end_nodes, None, None, None, geo.node_to_end, None, None, None),
+        template, np.float32(scale_h), assign.astype(np.int32),
+        options.left_right, options.arm_axis, options.arm_anchor, options.interior_hands,
     )), dtype=np.float64)
     nodes, final_assign = result[:7].astype(np.int64), result[7:12].astype(np.int64)
     swaps, margins, left_axis = result[12:14] > 0.5, result[14:16], result[16:19]
