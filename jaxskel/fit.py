@@ -720,6 +720,11 @@ def _template_lengths(template: Template) -> Array:
     return jnp.asarray(template.bone_lengths, jnp.float32)
 
 
+@functools.lru_cache(maxsize=32)
+def _template_rest(template: Template) -> Array:
+    return jnp.asarray(template.rest_positions, jnp.float32)
+
+
 def _bone_lengths_of(template, name="template") -> Array:
     if isinstance(template, Template):
         return _template_lengths(template)
@@ -829,6 +834,33 @@ def fit_skeleton(
     _check_graph(graph)
     return fit_joints(graph, _bone_lengths_of(template), _check(init_joints, (N_JOINTS, 3), "init_joints"),
                       _check(labelled, (N_LABELS, 3), "labelled"), _mask_or_default(label_mask), params)
+
+
+@jax.jit
+def _fit_from_labels_jit(graph, lengths, rest, labelled, label_mask, left_axis, params):
+    init = _init_one(labelled, label_mask, rest, lengths, graph, left_axis)
+    return init, _fit_one(graph, lengths, init, labelled, label_mask, params)
+
+
+def fit_from_labels(
+    graph: PaddedGraph,
+    template: Template,
+    labelled: Float[ArrayLike, "7 3"],
+    label_mask: Bool[ArrayLike, "7"] | None = None,
+    params: FitParams = FitParams(),
+    *,
+    left_axis: Float[ArrayLike, "3"] | None = None,
+) -> tuple[Float[Array, "J 3"], FitResult]:
+    """:func:`init_joints_from_labels` (with the graph) then :func:`fit_skeleton`, as one compiled
+    call: the pipeline's fit stage. Returns the initial joints and the fit. One dispatch instead
+    of two, and the initial pose never leaves the device."""
+    _check_graph(graph)
+    if not isinstance(template, Template):
+        raise InputError(f"template: expected a Template, got {type(template).__name__}")
+    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
+    return _fit_from_labels_jit(graph, _template_lengths(template), _template_rest(template),
+                                _check(labelled, (N_LABELS, 3), "labelled"), _mask_or_default(label_mask),
+                                left, params)
 
 
 def _fit_mapped(graphs, lengths, init_joints, labelled, label_mask, params):

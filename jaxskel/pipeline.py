@@ -184,7 +184,6 @@ class PoseEstimator:
         self.options = options
         self.carver = carve.make_carver(rig, options.grid_shape, options.voxel_size, **dict(options.carve))
         self.descriptors = match.template_descriptors(template)
-        self.bone_lengths = jnp.asarray(template.bone_lengths, dtype=jnp.float32)
 
     def __call__(self, silhouettes) -> PoseEstimate:
         return self.estimate(silhouettes)
@@ -258,8 +257,9 @@ class PoseEstimator:
         return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scoop_status, fit_result=code)
 
     def _fit(self, padded: PaddedGraph, labels: match.Labels) -> tuple[np.ndarray, int]:
-        labelled, mask, init = fit_inputs(padded, labels, self.template)
-        result = fit.fit_skeleton(padded, self.bone_lengths, init, labelled, mask, self.options.fit)
+        labelled, mask = _labelled(padded, labels)
+        _, result = fit.fit_from_labels(padded, self.template, labelled, mask, self.options.fit,
+                                        left_axis=labels.left_axis.astype(np.float32))
         joints, code = jax.device_get((result.joints, result.result))
         return np.asarray(joints, dtype=np.float64), int(code)
 
@@ -267,12 +267,15 @@ class PoseEstimator:
 def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template):
     """What the fit of one frame starts from: the labelled positions (7, 3) (zero where a label is
     missing), the label mask (7,) and the initial joints (15, 3) from the labels."""
-    positions = labels.positions(padded)
-    mask = labels.nodes >= 0
-    labelled = np.where(mask[:, None], positions, 0.0).astype(np.float32)
+    labelled, mask = _labelled(padded, labels)
     init = fit.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
                                        left_axis=labels.left_axis.astype(np.float32))
     return labelled, mask, init
+
+
+def _labelled(padded: PaddedGraph, labels: match.Labels):
+    mask = labels.nodes >= 0
+    return np.where(mask[:, None], labels.positions(padded), 0.0).astype(np.float32), mask
 
 
 _CACHE: dict = {}

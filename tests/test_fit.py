@@ -186,6 +186,24 @@ def test_left_axis_sets_the_initial_torso():
             assert joint_errors(flipped[girdle], pose[girdle]).min() > 0.1
 
 
+def test_fit_from_labels_is_the_initialisation_then_the_fit(frames):
+    # The pipeline's one compiled call must give what its two public steps give, and the known pose.
+    pose, sg, _ = frames[0]
+    mask = np.array([True] * 6 + [False])  # the pelvis label missing
+    left = (pose[JOINT_INDEX["HipL"]] - pose[JOINT_INDEX["HipR"]]).astype(np.float32)
+    init, res = fit.fit_from_labels(sg.graph, TEMPLATE, sg.labelled, mask, left_axis=left)
+    init2 = fit.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph, mask, left_axis=left)
+    res2 = fit.fit_skeleton(sg.graph, TEMPLATE, init2, sg.labelled, mask)
+    np.testing.assert_allclose(init, init2, atol=1e-6)
+    np.testing.assert_allclose(res.joints, res2.joints, atol=1e-5)
+    assert int(res.result) == 0 and joint_errors(res.joints, pose).max() < POSE_TOL
+    # Under the tests' type checker the annotations fire first; without it, fit.py's own checks.
+    with pytest.raises((InputError, TypeCheckError), match="template"):
+        fit.fit_from_labels(sg.graph, TEMPLATE.bone_lengths, sg.labelled)
+    with pytest.raises((InputError, TypeCheckError), match="labelled"):
+        fit.fit_from_labels(sg.graph, TEMPLATE, np.zeros((5, 3), np.float32))
+
+
 def test_missing_labels_and_no_graph_do_not_fail(frames):
     pose, sg, init = frames[0]
     mask = np.ones(7, bool)
