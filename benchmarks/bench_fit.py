@@ -204,7 +204,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
             "gauss_newton": fit.FitParams(solver="gauss_newton"),
             "dogleg": fit.FitParams(solver="dogleg"),
             "levenberg_marquardt_no_branches": fit.FitParams(branches=False),
-            "levenberg_marquardt_k3": fit.FitParams(samples_per_bone=3),
+            "levenberg_marquardt_k5": fit.FitParams(samples_per_bone=5),
         })
     fns = {
         "jaxskel": lambda i: fit.fit_skeleton(graphs[i], template, inits[i], labelled[i]),

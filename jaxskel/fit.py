@@ -111,7 +111,11 @@ class FitParams(eqx.Module):
       the 90th percentile) for a median joint error of 42.2 mm, 1e-2 / 1e-3 10 steps and 42.2 mm,
       3e-2 / 3e-3 8 steps (15) and 41.7 mm; a tight solve (1e-6) took 46 steps for 42.2 mm. On
       synthetic graphs 3e-2 stops within 1.1 mm of the tight solve.
-    - ``samples_per_bone`` (static, 5): sample points per bone, at ``(k + 0.5) / K`` of its length.
+    - ``samples_per_bone`` (static, 3): sample points per bone, at ``(k + 0.5) / K`` of its length.
+      On 134 pipeline frames of the Table 1 sequences 3 samples instead of 5 cut the fit's time by
+      ~15 % and lowered the median joint error against the mocap joints from 41.7 to 40.0 mm
+      (shoulders 86 -> 76 mm): fewer samples near a bone's ends pull it less towards the torso's
+      edges where the graph has no upper arm.
     - ``candidates_per_bone`` (static, 32): graph edges nearest to each bone of the initial pose
       among which its samples look for their nearest edge (at most ``M``).
     - ``branches`` (static, True): attract each bone only to its branch of the graph, the tree
@@ -132,7 +136,7 @@ class FitParams(eqx.Module):
     norm_weight: Real[ArrayLike, ""] = 0.1
     rtol: Real[ArrayLike, ""] = 3e-2
     atol: Real[ArrayLike, ""] = 3e-3
-    samples_per_bone: int = eqx.field(static=True, default=5)
+    samples_per_bone: int = eqx.field(static=True, default=3)
     candidates_per_bone: int = eqx.field(static=True, default=32)
     branches: bool = eqx.field(static=True, default=True)
     max_steps: int = eqx.field(static=True, default=50)
