@@ -6,11 +6,14 @@ template's lengths, attracting the bones to the skeletal graph (instead of to th
 as in its reference [3]). Here that refinement is a nonlinear least-squares problem solved with
 optimistix's Levenberg-Marquardt:
 
-* Parameters: the pelvis position and one free 3-vector ``v_b`` per bone (45 numbers). Joints
-  follow by forward kinematics, ``child = parent + length_b * v_b / |v_b|``, so every bone has
-  exactly the template's length whatever the solver does. A weak gauge residual ``|v_b| - 1``
-  removes the scale freedom of each ``v_b`` (which would make the normal equations and the implicit
-  adjoint's linear system singular); it does not move the joints.
+* Parameters: the pelvis position and two numbers ``(a_b, c_b)`` per bone (31 in all), the bone's
+  direction in a chart around its initial direction ``u_b``: ``w_b = a_b t_b + c_b s_b`` with
+  ``t_b, s_b`` perpendicular to ``u_b``, and ``d_b = cos|w_b| u_b + sin|w_b| w_b / |w_b|`` (the
+  exponential map: every direction up to half a turn from the start, smooth). Joints follow
+  by forward kinematics, ``child = parent + length_b * d_b``, so every bone has exactly the
+  template's length whatever the solver does. A free 3-vector per bone (45 numbers) needed a gauge
+  residual against its scale, and made every step's normal equations (J^T J, Cholesky) 2-3 times
+  larger: on CPU those dominate a step.
 * Bone residuals: each bone is sampled at ``samples_per_bone`` interior points, and each sample is
   attracted to the nearest edge of the skeletal graph (the 3-vector from the closest point of that
   edge). The nearest edge is chosen inside the residual, among the ``candidates_per_bone`` edges
@@ -102,7 +105,6 @@ class FitParams(eqx.Module):
       edges, fold the shoulders across the chest (measured on CMU hulls: shoulders ~27 cm off after
       the fit although the initialisation had them within ~3 cm). It biases the girdle towards the
       initialisation, so it is off for graphs that do show the upper arms.
-    - ``norm_weight`` (0.1): weight of the ``|v_b| - 1`` gauge residuals (no effect on the joints).
     - ``rtol`` (3e-2), ``atol`` (3e-3 m): optimistix's termination tolerances (on the parameters
       and on the residuals). On real graphs Gauss-Newton converges only linearly (large residuals
       remain: arms without graph edges, the girdle prior), and the last steps creep along flat
@@ -133,7 +135,6 @@ class FitParams(eqx.Module):
     inner_weight: Real[ArrayLike, ""] = 0.3
     huber_delta: Real[ArrayLike, ""] = 0.05
     girdle_prior_weight: Real[ArrayLike, ""] = 0.0
-    norm_weight: Real[ArrayLike, ""] = 0.1
     rtol: Real[ArrayLike, ""] = 3e-2
     atol: Real[ArrayLike, ""] = 3e-3
     samples_per_bone: int = eqx.field(static=True, default=3)
@@ -305,11 +306,18 @@ def _huber_factor(d2, delta):
     return jnp.where(far, jnp.sqrt(jnp.maximum(2.0 * delta * d - delta * delta, 0.0)) / d, 1.0)
 
 
-def _params_from_joints(joints):
-    """Solver parameters [pelvis (3), bone directions (3, B) row by row] of a pose (15, 3)."""
+def _chart(joints):
+    """Each bone's initial direction ``u`` and two unit vectors ``t, s`` perpendicular to it and to
+    each other, all (3, B) coordinates first, from a pose (15, 3)."""
     v = joints[_BONE_CHILD] - joints[_BONE_PARENT]
-    unit = v / jnp.maximum(_norm3(v), 1e-9)[:, None]
-    return jnp.concatenate([joints[_PELVIS], unit.T.reshape(-1)])
+    u = (v / jnp.maximum(_norm3(v), 1e-9)[:, None]).T
+    # The world axis least aligned with u, made perpendicular to it.
+    axis = jnp.argmin(jnp.abs(u), axis=0)
+    e = (jnp.arange(3)[:, None] == axis[None, :]).astype(u.dtype)
+    t = e - jnp.sum(e * u, axis=0)[None, :] * u
+    t = t / jnp.sqrt(jnp.sum(t * t, axis=0))[None, :]
+    s = jnp.stack([u[1] * t[2] - u[2] * t[1], u[2] * t[0] - u[0] * t[2], u[0] * t[1] - u[1] * t[0]])
+    return u, t, s
 
 
 def _point_matrix(n_samples: int) -> np.ndarray:
@@ -321,16 +329,24 @@ def _point_matrix(n_samples: int) -> np.ndarray:
     return np.concatenate([samples.reshape(-1, N_BONES), _ANCESTORS[_LABEL_JOINT], _ANCESTORS]).astype(np.float32)
 
 
-def _points(y, lengths, n_samples: int):
-    """(3, B*K + 7 + 15) points of the pose ``y``, coordinates first (see :func:`_point_matrix`),
-    and the norms of the direction vectors. Everything in the solve is laid out coordinates-first:
-    XLA's CPU kernels for a trailing axis of 3 were several times slower and dominated the solve."""
-    pelvis = y[:3]
-    v = y[3:].reshape(3, N_BONES)
-    vnorm = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    scaled = v * (lengths / vnorm)[None, :]
-    pts = scaled @ jnp.asarray(_point_matrix(n_samples)).T + pelvis[:, None]
-    return pts, vnorm
+def _points(y, lengths, chart, n_samples: int):
+    """(3, B*K + 7 + 15) points of the pose ``y`` = [pelvis (3), a (B), c (B)] in the bones' charts
+    (see :func:`_chart`, :func:`_point_matrix`), coordinates first. Everything in the solve is laid
+    out coordinates-first: XLA's CPU kernels for a trailing axis of 3 were several times slower and
+    dominated the solve."""
+    u, t, s = chart
+    pelvis, a, c = y[:3], y[3:3 + N_BONES], y[3 + N_BONES:]
+    # The exponential map: turn u by |w| towards w = a t + c s. Uniform up to half a turn, where
+    # normalize(u + w) flattens out near a quarter turn (measured: more frames needing 40-50 steps).
+    # The series below 1e-8 rad^2 keeps the derivatives finite at w = 0, the starting point.
+    w = a[None, :] * t + c[None, :] * s
+    angle2 = a * a + c * c
+    small = angle2 < 1e-8
+    angle = jnp.sqrt(jnp.where(small, 1.0, angle2))
+    cos = jnp.where(small, 1.0 - 0.5 * angle2, jnp.cos(angle))
+    sinc = jnp.where(small, 1.0 - angle2 / 6.0, jnp.sin(angle) / angle)
+    scaled = (u * cos[None, :] + w * sinc[None, :]) * lengths[None, :]
+    return scaled @ jnp.asarray(_point_matrix(n_samples)).T + pelvis[:, None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -347,7 +363,7 @@ class _Args(NamedTuple):
     label_w: Array  # (7,)
     bone_w: Array  # (B,)
     huber_delta: Array
-    norm_weight: Array
+    chart: tuple  # (u, t, s), each (3, B): the bones' initial directions and their tangent planes
     girdle_offsets: Array  # (4, 3) initial offsets of the girdle joints from their anchors
     girdle_weight: Array
 
@@ -383,7 +399,7 @@ def _bone_residual(samples, cand_a, cand_ab, cand_inv, cand_valid, bone_w, delta
 @functools.partial(_bone_residual.defjvp, symbolic_zeros=True)
 def _bone_residual_jvp(primals, tangents):
     # Each sample's residual depends on that sample alone, so its 3x3 Jacobian comes from three
-    # directional derivatives (all samples at once), and the solver's 45-column Jacobian is then a
+    # directional derivatives (all samples at once), and the solver's 31-column Jacobian is then a
     # cheap contraction. Differentiating the residual end to end instead made XLA re-evaluate the
     # projection and Huber terms for every column: the largest kernel of the solve.
     samples, *rest = primals
@@ -414,7 +430,7 @@ def _bone_residual_jvp(primals, tangents):
 
 
 def _residual_parts(y, args: _Args, n_samples: int):
-    pts, vnorm = _points(y, args.lengths, n_samples)
+    pts = _points(y, args.lengths, args.chart, n_samples)
     n_bone = N_BONES * n_samples
     samples = pts[:, :n_bone].reshape(3, N_BONES, n_samples)
     bone_res, bone_vec = _bone_residual(samples, args.cand_a, args.cand_ab, args.cand_inv,
@@ -422,16 +438,15 @@ def _residual_parts(y, args: _Args, n_samples: int):
     label_vec = pts[:, n_bone:n_bone + N_LABELS] - args.labels
     g = _huber_factor(label_vec[0] ** 2 + label_vec[1] ** 2 + label_vec[2] ** 2, args.huber_delta)
     label_res = label_vec * (g * args.label_w)[None]
-    norm_res = args.norm_weight * (vnorm - 1.0)
     joints = pts[:, n_bone + N_LABELS:].T
     girdle_res = args.girdle_weight * (joints[_GIRDLE_JOINT] - joints[_GIRDLE_ANCHOR] - args.girdle_offsets)
-    return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), norm_res, girdle_res.reshape(-1))
+    return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1))
 
 
 def _make_solver(params: FitParams):
     # Tolerances may be traced values: optimistix only does arithmetic with them.
-    # The normal equations (45 x 45, Cholesky) instead of QR of the stacked Jacobian: on CPU each
-    # step costs a third (measured); the gauge residuals keep J^T J positive definite.
+    # The normal equations (31 x 31, Cholesky) instead of QR of the stacked Jacobian: on CPU each
+    # step costs a third (measured); Levenberg-Marquardt's damping keeps them positive definite.
     linear = lx.Normal(lx.Cholesky()) if params.linear_solver == "cholesky" else lx.QR()
     cls = {"levenberg_marquardt": optx.LevenbergMarquardt, "gauss_newton": optx.GaussNewton,
            "dogleg": optx.Dogleg}[params.solver]
@@ -471,10 +486,11 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
     cand_inv = 1.0 / jnp.maximum(cand_ab[0] ** 2 + cand_ab[1] ** 2 + cand_ab[2] ** 2, 1e-12)
     args = _Args(cand_a, cand_ab, cand_inv, cand_valid, lengths, labels.T, label_w, bone_w,
                  jnp.asarray(params.huber_delta, dtype),
-                 jnp.asarray(params.norm_weight * _RESIDUAL_SCALE, dtype),
+                 jax.lax.stop_gradient(_chart(init_joints)),
                  jax.lax.stop_gradient(init_joints[_GIRDLE_JOINT] - init_joints[_GIRDLE_ANCHOR]),
                  jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype))
-    return args, _params_from_joints(init_joints)
+    y0 = jnp.concatenate([init_joints[_PELVIS], jnp.zeros(2 * N_BONES, dtype)])
+    return args, y0
 
 
 def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, params: FitParams):
@@ -553,13 +569,13 @@ _INIT_SAMPLES = 3  # per bone
 _INIT_COST_CAP = 0.05**2
 
 
-def _nearest_node_d2(points, nodes, valid):
-    """Squared distance (P,) from each point (P,3) to the nearest valid node (M,3), as one matrix
-    product (|p|^2 + |n|^2 - 2 p.n): the initialisation's search scores thousands of points."""
-    pp = jnp.sum(points * points, axis=1)
-    nn = jnp.where(valid, jnp.sum(nodes * nodes, axis=1), jnp.inf)
-    d2 = pp[:, None] + nn[None, :] - 2.0 * points @ nodes.T
-    return jnp.maximum(jnp.min(d2, axis=1), 0.0)
+def _nearest_node_d2(points, nodes):
+    """Squared distance (P,) from each point (P,3) to the nearest node (M,3) (padding rows moved far
+    away by the caller). Written coordinate by coordinate on the (P, M) plane: as a matrix product
+    (|p|^2 + |n|^2 - 2 p.n) the contraction over 3 went to a library dot call that took ~110 us of
+    the initialisation's ~290 (XLA CPU, 500 points x 64 nodes)."""
+    d2 = sum((points[:, k][:, None] - nodes[:, k][None, :]) ** 2 for k in range(3))
+    return jnp.min(d2, axis=1)
 
 
 def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None):
@@ -648,27 +664,34 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
         return pose_for(lat0, jnp.zeros(len(_LIMBS), dtype))
 
     # With a graph: score candidate poses by how close their bones lie to the graph's nodes.
-    nodes = jnp.asarray(graph.positions, dtype) - anchor[None, :]  # centred: fewer float32 digits lost
     valid = jnp.asarray(graph.mask)
     have_graph = jnp.any(valid)
+    # Centred (fewer float32 digits lost); padding rows 1 km away instead of a mask on every distance.
+    nodes = jnp.where(valid[:, None], jnp.asarray(graph.positions, dtype) - anchor[None, :], 1e3)
     t = (jnp.arange(_INIT_SAMPLES, dtype=dtype) + 0.5) / _INIT_SAMPLES
 
-    def bone_costs(joints):  # (B,) capped squared distances of each bone's samples
-        p, c = joints[_BONE_PARENT] - anchor[None, :], joints[_BONE_CHILD] - anchor[None, :]
+    def bone_costs(joints, bones=np.arange(N_BONES)):  # capped squared distances of each bone's samples
+        p, c = joints[_BONE_PARENT[bones]] - anchor[None, :], joints[_BONE_CHILD[bones]] - anchor[None, :]
         pts = (p[:, None, :] + t[None, :, None] * (c - p)[:, None, :]).reshape(-1, 3)
-        d2 = jnp.minimum(_nearest_node_d2(pts, nodes, valid), _INIT_COST_CAP)
-        return d2.reshape(N_BONES, _INIT_SAMPLES).sum(axis=1)
+        d2 = jnp.minimum(_nearest_node_d2(pts, nodes), _INIT_COST_CAP)
+        return d2.reshape(len(bones), _INIT_SAMPLES).sum(axis=1)
 
     def limb_and_torso_costs(lat, bend):
         bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)))
         limbs = jnp.stack([bc[b1] + bc[b2] for b1, b2 in _LIMB_BONES])
         return limbs, sum(bc[b] for b in _TORSO_BONES)
 
+    limb_bones = np.array([b for pair in _LIMB_BONES for b in pair])
+
+    def limb_costs(lat, bend):  # (4,): the limbs' bones only
+        bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)), limb_bones)
+        return bc[0::2] + bc[1::2]
+
     fine = jnp.arange(_N_BENDS, dtype=dtype) * (2 * np.pi / _N_BENDS)
 
     def labels_axis():
         """The torso keeps the labels' left-right axis; the graph picks each limb's bend only."""
-        limbs, _ = jax.vmap(lambda bd: limb_and_torso_costs(lat0, bd))(fine)
+        limbs = jax.vmap(lambda bd: limb_costs(lat0, bd))(fine)
         return lat0, fine[jnp.argmin(limbs, axis=0)]
 
     def searched_axis():

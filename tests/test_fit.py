@@ -26,7 +26,9 @@ POSE_TOL = 0.010  # m per joint: fitted vs true pose
 INIT_PERTURBATION = 0.10  # m: largest joint displacement of a perturbed initialisation
 # Finite differences in float32 through an iterative solve: the solve is converged to ~1e-6 m, so
 # a central difference with a 1 mm step carries ~1e-3 absolute noise on derivatives of order 1.
-FD_STEP = 1e-3
+# A bone sample next to a graph node may switch edges within one step (a kink of the fitted pose),
+# so each derivative is the median of central differences with steps of 0.5, 1 and 2 mm.
+FD_STEPS = (5e-4, 1e-3, 2e-3)
 FD_ATOL = 5e-3
 FD_RTOL = 1e-2
 # A template 2 % short of the subject: the fit keeps residuals, so the derivatives are not trivial,
@@ -308,9 +310,11 @@ def test_gradients_through_the_solve_match_finite_differences(frames):
     positions0 = sg.graph.positions
     g_len, g_pos = jax.grad(loss, argnums=(0, 1))(lengths0, positions0)
     assert np.all(np.isfinite(g_len)) and np.all(np.isfinite(g_pos))
+    def central(f):
+        return float(np.median([(f(h) - f(-h)) / (2 * h) for h in FD_STEPS]))
+
     # Bone lengths: every component by central differences.
-    fd = np.array([(loss(lengths0.at[b].add(FD_STEP), positions0) - loss(lengths0.at[b].add(-FD_STEP), positions0))
-                   / (2 * FD_STEP) for b in range(len(BONES))])
+    fd = np.array([central(lambda h, b=b: loss(lengths0.at[b].add(h), positions0)) for b in range(len(BONES))])
     np.testing.assert_allclose(np.asarray(g_len), fd, atol=FD_ATOL, rtol=FD_RTOL)
     # Graph positions: directional derivatives along smooth (affine) deformations of the graph.
     # (Independent random moves of the nodes make every chain jagged, and a bone sample next to a
@@ -320,8 +324,8 @@ def test_gradients_through_the_solve_match_finite_differences(frames):
     rng = np.random.default_rng(9)
     for _ in range(3):
         d = jnp.asarray((pos @ rng.normal(size=(3, 3)).T + rng.normal(size=3)) * valid, jnp.float32)
-        fd = (loss(lengths0, positions0 + FD_STEP * d) - loss(lengths0, positions0 - FD_STEP * d)) / (2 * FD_STEP)
-        np.testing.assert_allclose(float(jnp.sum(g_pos * d)), float(fd), atol=FD_ATOL, rtol=FD_RTOL)
+        fd = central(lambda h, d=d: loss(lengths0, positions0 + h * d))
+        np.testing.assert_allclose(float(jnp.sum(g_pos * d)), fd, atol=FD_ATOL, rtol=FD_RTOL)
 
 
 def test_bad_inputs_raise_input_errors(frames):
