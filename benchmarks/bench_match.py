@@ -3,7 +3,8 @@
 Input (``--source``): ``synthetic`` (default), a posed body graph sampled along the bones of an
 adult template (nodes every ~3 cm, 5 mm noise, two spurious branches; ~160 nodes padded to 256),
 the graph the tests use; or ``cmu``, the pruned scooped graphs of one carved frame of each Table 1
-sequence (:func:`bench_scoop.cmu_hulls`, needs the CMU data), timed in turn. Everything is timed
+sequence (:func:`bench_scoop.cmu_hulls`, needs the CMU data; ~45 nodes, padded to 64 rows as the
+pipeline pads them), timed in turn. Everything is timed
 after compilation, one call at a time, and reported as medians.
 
 - ``jaxskel_ms``: one frame's labelling, :func:`jaxskel.match.label_graph` end to end with the
@@ -67,7 +68,8 @@ def _dtw_numpy(a, b):
 
 
 def _cmu_graphs():
-    """(name, padded pruned scooped graph, template descriptors) of one frame per Table 1 sequence."""
+    """(name, pruned scooped graph padded as the pipeline pads it, template descriptors) of one frame
+    per Table 1 sequence."""
     import dataclasses
 
     spec = importlib.util.spec_from_file_location("_scoop_bench", ROOT / "benchmarks" / "bench_scoop.py")
@@ -83,7 +85,8 @@ def _cmu_graphs():
         skel, _ = mocap.load_cmu_trial(datasets.cmu_dir(), name.split("@")[0])
         graph = prune_graph(scoop.scoop_skeleton(occupancy, grid, options.scoop).graph, **dataclasses.asdict(options.prune))
         td = match.template_descriptors(skeleton.template_from_asf(skel))
-        out.append((name, graph.to_padded(options.max_nodes), td))
+        # Padded as the pipeline pads it: to the smallest of its sizes that holds the graph.
+        out.append((name, graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes)), td))
     return out
 
 

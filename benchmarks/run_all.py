@@ -61,8 +61,16 @@ def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
 def format_table(report: dict) -> str:
     lines = [f"device: {report['device']}", f"{'stage':<10} {'metric':<16} {'value':>10}   paper"]
     for stage, values in report["stages"].items():
+        # One level of nesting (e.g. fit's ``cmu`` entry) is shown as ``cmu.ms``.
+        flat = {}
         for key, value in values.items():
-            if isinstance(value, (int, float)) and (key.endswith("_ms") or key in ("fps", "ms_per_frame")):
+            if isinstance(value, dict):
+                flat.update({f"{key}.{k}": v for k, v in value.items()})
+            else:
+                flat[key] = value
+        for key, value in flat.items():
+            leaf = key.rsplit(".", 1)[-1]
+            if isinstance(value, (int, float)) and (leaf.endswith("_ms") or leaf in ("ms", "fps", "ms_per_frame")):
                 paper = PAPER_MS.get(stage) if key in ("jaxskel_ms", "ms_per_frame") else None
                 lines.append(f"{stage:<10} {key:<16} {value:>10.3f}   {'' if paper is None else f'{paper:.1f} ms'}")
     return "\n".join(lines)
