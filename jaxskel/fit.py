@@ -337,7 +337,8 @@ def _points(y, lengths, chart, n_samples: int):
     u, t, s = chart
     pelvis, a, c = y[:3], y[3:3 + N_BONES], y[3 + N_BONES:]
     # The exponential map: turn u by |w| towards w = a t + c s. Uniform up to half a turn, where
-    # normalize(u + w) flattens out near a quarter turn (measured: more frames needing 40-50 steps).
+    # normalize(u + w) flattens out near a quarter turn (on 134 real frames 9 instead of 4 fits
+    # needed more than 20 steps).
     # The series below 1e-8 rad^2 keeps the derivatives finite at w = 0, the starting point.
     w = a[None, :] * t + c[None, :] * s
     angle2 = a * a + c * c
@@ -571,9 +572,9 @@ _INIT_COST_CAP = 0.05**2
 
 def _nearest_node_d2(points, nodes):
     """Squared distance (P,) from each point (P,3) to the nearest node (M,3) (padding rows moved far
-    away by the caller). Written coordinate by coordinate on the (P, M) plane: as a matrix product
-    (|p|^2 + |n|^2 - 2 p.n) the contraction over 3 went to a library dot call that took ~110 us of
-    the initialisation's ~290 (XLA CPU, 500 points x 64 nodes)."""
+    away by the caller). Written coordinate by coordinate on the (P, M) plane, which XLA fuses into
+    one loop; the |p|^2 + |n|^2 - 2 p.n form needs a matrix product over an axis of 3, a library
+    call on XLA CPU."""
     d2 = sum((points[:, k][:, None] - nodes[:, k][None, :]) ** 2 for k in range(3))
     return jnp.min(d2, axis=1)
 
