@@ -797,6 +797,17 @@ def _check_graph(graph, lead: int = 0, name: str = "graph"):
             raise InputError(f"{name}.{field}: expected shape {tuple(pos.shape[:-1])}, got {describe_array(arr)}")
 
 
+def _init_inputs(labelled, label_mask, template, left_axis):
+    """The initialisation's checked inputs: labelled (7, 3), mask (7,), the template's rest pose and
+    the left axis (zeros when not given: the torso then follows the labels)."""
+    labelled = _check(labelled, (N_LABELS, 3), "labelled")
+    mask = _mask_or_default(label_mask)
+    if not isinstance(template, Template):
+        raise InputError(f"template: expected a Template, got {type(template).__name__}")
+    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
+    return labelled, mask, _template_rest(template), left
+
+
 def init_joints_from_labels(
     labelled: Float[ArrayLike, "7 3"],
     template: Template,
@@ -822,13 +833,8 @@ def init_joints_from_labels(
     hands' and feet's differences, which a walking stride turns.
     Jitted; the template's values are traced.
     """
-    labelled = _check(labelled, (N_LABELS, 3), "labelled")
-    mask = _mask_or_default(label_mask)
-    if not isinstance(template, Template):
-        raise InputError(f"template: expected a Template, got {type(template).__name__}")
+    labelled, mask, rest, left = _init_inputs(labelled, label_mask, template, left_axis)
     lengths = _bone_lengths_of(template if bone_lengths is None else bone_lengths, "bone_lengths")
-    rest = jnp.asarray(template.rest_positions, jnp.float32)
-    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
     if graph is None:
         return _init_jit(labelled, mask, rest, lengths, left)
     _check_graph(graph)
@@ -883,12 +889,8 @@ def fit_from_labels(
     call: the pipeline's fit stage. Returns the initial joints and the fit. One dispatch instead
     of two, and the initial pose never leaves the device."""
     _check_graph(graph)
-    if not isinstance(template, Template):
-        raise InputError(f"template: expected a Template, got {type(template).__name__}")
-    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
-    return _fit_from_labels_jit(graph, _template_lengths(template), _template_rest(template),
-                                _check(labelled, (N_LABELS, 3), "labelled"), _mask_or_default(label_mask),
-                                left, params)
+    labelled, mask, rest, left = _init_inputs(labelled, label_mask, template, left_axis)
+    return _fit_from_labels_jit(graph, _template_lengths(template), rest, labelled, mask, left, params)
 
 
 def _fit_mapped(graphs, lengths, init_joints, labelled, label_mask, params):
