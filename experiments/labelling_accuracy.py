@@ -36,7 +36,8 @@ Each method is scored on the same graphs: ``default`` (``MatchOptions()``, strai
 left/right post-processing) and ``previous`` (the defaults before they were chosen on these graphs).
 
 Run: ``python experiments/labelling_accuracy.py --step 100 --out FILE.json`` (about 200 frames,
-a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (graph.prune_graph).
+a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (graph.prune_graph);
+``--grid X Y Z`` another fine grid shape (default the paper's 96 x 96 x 128 voxels of 15 mm).
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
     return {"joints_lr": own, "joints_any": either, "reachable": bool(np.all(reach)), "joints_reachable": reach}
 
 
-def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True) -> dict:
+def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig, build
@@ -102,6 +103,8 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     params = build(pipeline.PruneParams, {**dataclasses.asdict(options.prune), **(prune or {})}, None, "prune.")
     prune = dataclasses.asdict(params)
     options = dataclasses.replace(options, prune=params)
+    if grid_shape is not None:
+        options = dataclasses.replace(options, grid_shape=tuple(int(n) for n in grid_shape))
     methods = _methods()
     per_seq, frames_out = {}, []
     match_ms = {name: [] for name in methods}
@@ -164,7 +167,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     total = {name: _summary(sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter()))
              for name in methods}
     return {
-        "definition": {"tolerance_m": TOLERANCE, "step": step, "frames": "0, step, 2 step, ... of each sequence",
+        "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "frames": "0, step, 2 step, ... of each sequence",
                        "prune": prune, "methods": {
                            "default": "MatchOptions()", "paper": "PAPER_OPTIONS, paths='bones'",
                            "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
@@ -234,14 +237,18 @@ def main(argv=None) -> int:
     parser.add_argument("--cmu-dir", help="the CMU folder (default: jaxskel.datasets.cmu_dir())")
     parser.add_argument("--prune", action="append", default=[], metavar="KEY=VALUE",
                         help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes); repeatable")
+    parser.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"),
+                        help="the fine grid's shape in voxels (default: the paper's 96 96 128)")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
     if args.step < 1:
         parser.error("--step must be at least 1")
+    if args.grid is not None and min(args.grid) < 1:
+        parser.error("--grid: each side must be a positive number of voxels")
     from jaxskel.errors import ConfigError
 
     try:
-        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune))
+        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid)
     except ConfigError as err:
         parser.error(f"--prune: {err}")
     for method in result["total"]:

@@ -15,7 +15,11 @@ over layer components (~10^2..10^3) and clusters (~10^2):
    voxel of one is a 26-neighbour of a voxel of the other (both have a voxel on their facing sides),
    and all voxels of a 2-voxel block touch each other, so block connectivity is exactly the voxels'
    26-connectivity: parts one empty voxel apart stay apart. Per-block voxel counts and coordinate
-   sums come from each block's 8-bit occupancy mask by table lookup.
+   sums come from each block's 8-bit occupancy mask by table lookup. The blocks are aligned to the
+   world's voxel lattice (their corners at even multiples of the voxel size, for ``block=2``), not
+   to the grid's corner: the carve places the grid on each frame's person, a voxel this way or that,
+   and with grid-aligned blocks the same hull gave another graph (13_18: 51 or 56 nodes in frame
+   100 on grids one voxel apart).
 2. **Seed and component.** The seed is the highest occupied voxel (largest z); among several at that
    height, the one nearest to their mean (x, y). A breadth-first search over the block graph from the
    seed's block gives every block its geodesic depth (number of block steps from the seed: the
@@ -68,7 +72,6 @@ for a 25k-voxel body on one core of the 2-core development machine when it is ot
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 from jaxtyping import Array, Bool
@@ -103,23 +106,24 @@ _SUB_PENALTY = {b: np.where(((np.arange(2 ** (b**3))[None, :] >> np.arange(b**3)
                 for b in (1, 2)}
 
 
-@functools.lru_cache(maxsize=2)
-def _block_tables(shape: tuple[int, int, int], b: int):
-    """For every voxel of a grid (by linear index): the linear index of its block in a block grid
-    padded by one block on every side (so neighbour offsets never wrap), and its bit in the block's
-    occupancy mask. Cached per grid shape: a few MB for the paper's grid."""
-    X, Y, Z = shape
-    bshape = ((X + b - 1) // b + 2, (Y + b - 1) // b + 2, (Z + b - 1) // b + 2)
-    i, j, k = (np.arange(s) for s in shape)
-    block = (((i // b + 1) * bshape[1])[:, None, None] + (j // b + 1)[None, :, None]) * bshape[2] + (k // b + 1)[None, None, :]
-    bit = (1 << (((i % b) * b)[:, None, None] + (j % b)[None, :, None]) * b + (k % b)[None, None, :])
-    block = block.astype(np.int32).reshape(-1)
-    bit = bit.astype(np.uint8).reshape(-1)
-    block.setflags(write=False)
-    bit.setflags(write=False)
+def _block_phase(grid: GridSpec, b: int) -> tuple[int, int, int]:
+    """Where the block lattice starts in the grid: blocks are aligned to the world's voxel lattice
+    (block corners at multiples of ``b`` voxel sizes from the world origin), not to the grid's
+    corner, so the graph of a body does not change when the grid is placed a voxel further on."""
+    return tuple(int(round(o / grid.voxel_size)) % b for o in grid.origin)
+
+
+def _blocks_of(x, y, z, shape: tuple[int, int, int], b: int, phase: tuple[int, int, int]):
+    """For occupied voxels at grid indices (x, y, z): the linear index of their block in a block
+    grid padded by one block on every side (so neighbour offsets never wrap) and their bit in the
+    block's occupancy mask; also the padded block grid's shape. Voxel i of an axis with phase p
+    lies in block (i + p) // b."""
+    bshape = tuple((n + p + b - 1) // b + 2 for n, p in zip(shape, phase))
+    shift = b.bit_length() - 1  # b is 1 or 2: shifts and masks instead of integer division
+    sx, sy, sz = (np.add(c, p, dtype=np.int32) for c, p in zip((x, y, z), phase))
+    block = (((sx >> shift) + 1) * bshape[1] + ((sy >> shift) + 1)) * bshape[2] + ((sz >> shift) + 1)
+    bit = np.left_shift(np.int32(1), (((sx & (b - 1)) << shift) + (sy & (b - 1)) << shift) + (sz & (b - 1)))
     return block, bit, bshape
-
-
 
 
 def _facing_masks(b: int) -> np.ndarray:
@@ -246,14 +250,18 @@ def scoop_skeleton(
     if n_voxels == 0:
         return ScoopResult(_empty_graph(), None, 0, 0, (), STATUS_EMPTY)
 
-    # 1. voxels and blocks. Per-voxel work is a handful of passes: the padded block index and the
-    # voxel's bit within its block come from cached tables; one bincount gives each block's
-    # occupancy mask, from which per-block counts and coordinate sums follow by table lookup.
+    # 1. voxels and blocks. Per-voxel work is a handful of passes over the occupied voxels: their
+    # grid indices, their block's padded index and their bit within it; one bincount gives each
+    # block's occupancy mask, from which per-block counts and coordinate sums follow by table lookup.
     b = params.block
-    block_of, bit_of, bshape = _block_tables(occ.shape, b)
-    # (np.take is faster than fancy indexing for these large gathers)
-    blin = np.take(block_of, lin)
-    mask_grid = np.bincount(blin, weights=np.take(bit_of, lin), minlength=bshape[0] * bshape[1] * bshape[2])
+    yz = Y * Z
+    x = lin // yz
+    rest = lin - x * yz
+    y = rest // Z
+    z = rest - y * Z
+    phase = _block_phase(grid, b)
+    blin, bit_of, bshape = _blocks_of(x, y, z, occ.shape, b, phase)
+    mask_grid = np.bincount(blin, weights=bit_of, minlength=bshape[0] * bshape[1] * bshape[2])
     blocks = np.flatnonzero(mask_grid > 0)
     n_blocks = int(blocks.size)
     lut = np.full(mask_grid.size, n_blocks, np.int32)  # n_blocks marks "no block"
@@ -265,20 +273,16 @@ def scoop_skeleton(
     bz_pad = blocks % bshape[2]
     by_pad = (blocks // bshape[2]) % bshape[1]
     bx_pad = blocks // (bshape[1] * bshape[2])
+    # the grid index of each block's first voxel, per axis
+    block_base = [(pad - 1) * b - p for pad, p in zip((bx_pad, by_pad, bz_pad), phase)]
     # per-block sums of x, y, z and of |v|^2 (offsets within a block are 0 or 1, so off^2 = off)
     bsum, bsq = [], np.zeros(n_blocks)
-    for pad, off in ((bx_pad, offx), (by_pad, offy), (bz_pad, offz)):
-        base = (pad - 1) * b
+    for base, off in zip(block_base, (offx, offy, offz)):
         so = off[masks]
         bsum.append(bcount * base + so)
         bsq += bcount * base * base + (2 * base + 1) * so
 
     # 2. seed: highest voxel, nearest to the mean (x, y) of the voxels at that height
-    yz = Y * Z
-    x = lin // yz
-    rest = lin - x * yz
-    y = rest // Z
-    z = rest - y * Z
     top = np.flatnonzero(z == z.max())
     if top.size > 1:
         tx, ty = x[top], y[top]
@@ -393,7 +397,7 @@ def scoop_skeleton(
     mine = np.flatnonzero(block_node >= 0)
     node_b = block_node[mine]
     # (3, n) and (8, n) layouts keep the reductions over the leading axis, which NumPy does fast
-    t = np.stack([(pad[mine] - 1) * b - np.take(pos[:, a], node_b) for a, pad in enumerate((bx_pad, by_pad, bz_pad))])
+    t = np.stack([base[mine] - np.take(pos[:, a], node_b) for a, base in enumerate(block_base)])
     corner = _SUB_OFFSETS[b].T @ (2.0 * t + 1.0)
     corner += np.take(_SUB_PENALTY[b], masks[mine], axis=1)  # -inf where the block has no voxel
     r2 = np.zeros(n_nodes)

@@ -1088,3 +1088,7 @@ def test_labelling_accuracy_scoring_rules():
     far[0, 2] += 0.02  # the head's end node 11 cm above the head joint
     assert not experiment.score_frame(far, np.arange(5), np.arange(5), truth)["reachable"]
     assert experiment.TOLERANCE == 0.10
+    # A grid side of zero voxels is refused by the command line before any frame is rendered.
+    with pytest.raises(SystemExit) as refused:
+        experiment.main(["--grid", "0", "96", "128"])
+    assert refused.value.code == 2

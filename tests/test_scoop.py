@@ -129,6 +129,28 @@ def test_synthetic_body_gives_five_end_nodes_at_head_hands_feet(pose, yaw):
     assert _is_tree(g)
 
 
+@pytest.mark.parametrize("block", BLOCKS)
+@pytest.mark.parametrize("shift", [(1, 0, 0), (0, 3, 0), (1, 1, 1), (2, 0, 0)])
+def test_graph_does_not_depend_on_where_the_grid_sits(block, shift):
+    """The same voxels (in world space) on a grid placed ``shift`` voxels lower give the same
+    graph: the carve places the grid on each frame's person, and that placement must not change
+    the skeleton. With blocks aligned to the grid's corner an odd shift used to give another graph."""
+    occ, _ = bench.synthetic_body("walk", GRID, np.deg2rad(60.0))
+    shift = np.array(shift)
+    moved_grid = GRID.with_origin(np.asarray(GRID.origin) - shift * VOX)
+    # voxel i of the first grid is voxel i + shift of the moved one (the feet touch the floor, so
+    # the moved grid reaches lower); the body stays clear of the top and sides
+    moved = np.zeros_like(occ)
+    moved[tuple(slice(s, None) for s in shift)] = occ[tuple(slice(0, n - s) for n, s in zip(occ.shape, shift))]
+    assert moved.sum() == occ.sum()
+    params = ScoopParams(block=block)
+    first, second = scoop_skeleton(occ, GRID, params).graph, scoop_skeleton(moved, moved_grid, params).graph
+    assert first.n_nodes == second.n_nodes
+    np.testing.assert_array_equal(first.parent, second.parent)
+    np.testing.assert_allclose(first.positions, second.positions, atol=1e-9)
+    np.testing.assert_allclose(first.radius, second.radius, atol=1e-9)
+
+
 def test_short_bump_is_pruned_long_arm_is_not():
     occ, _ = _cylinder(radius=5, k0=10, k1=80)
     # a bump 7.5 voxels (11 cm) out of a cylinder 11 voxels wide, and an arm 35 voxels (52 cm) out;
