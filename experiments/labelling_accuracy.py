@@ -1,7 +1,7 @@
 """End-node labelling accuracy on real scooped CMU hulls (issue 5).
 
-Every ``--step``-th frame (frames 0, step, 2 step, ...) of each Table 1 sequence present in the CMU
-folder runs through render -> carve -> scoop -> prune -> match exactly as
+Every ``--step``-th frame (frames 0, step, 2 step, ...; ``--offset K`` starts at frame K) of each
+Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match exactly as
 :class:`jaxskel.pipeline.PoseEstimator` chains them (the sequence's 10-camera ring rig of
 :func:`jaxskel.batch.sequence_rig`, the pipeline's default carve, scoop and prune parameters, the
 subject's ASF template, ``template_descriptors(template)``); the fit is not run. The labels are
@@ -89,7 +89,8 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
     return {"joints_lr": own, "joints_any": either, "reachable": bool(np.all(reach)), "joints_reachable": reach}
 
 
-def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None) -> dict:
+def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None,
+        offset: int = 0) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig, build
@@ -120,7 +121,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         truth_all = skeleton.cmu_joints(positions, names)
         counts = {name: Counter() for name in methods}
         t_seq = time.perf_counter()
-        for frame in range(0, positions.shape[0], step):
+        for frame in range(offset, positions.shape[0], step):
             truth = truth_all[frame]
             staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
             carve_status = pipeline.CARVE_STATUS[staged.carved.status]
@@ -167,7 +168,8 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     total = {name: _summary(sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter()))
              for name in methods}
     return {
-        "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "frames": "0, step, 2 step, ... of each sequence",
+        "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "offset": offset,
+                       "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
                        "prune": prune, "methods": {
                            "default": "MatchOptions()", "paper": "PAPER_OPTIONS, paths='bones'",
                            "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
@@ -237,18 +239,23 @@ def main(argv=None) -> int:
     parser.add_argument("--cmu-dir", help="the CMU folder (default: jaxskel.datasets.cmu_dir())")
     parser.add_argument("--prune", action="append", default=[], metavar="KEY=VALUE",
                         help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes); repeatable")
+    parser.add_argument("--offset", type=int, default=0,
+                        help="start at this frame (default 0): --step 20 --offset 10 gives frames none of the "
+                             "--step 20 (or 100) run has, to check a choice made on those on other frames")
     parser.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"),
                         help="the fine grid's shape in voxels (default: the paper's 96 96 128)")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
     if args.step < 1:
         parser.error("--step must be at least 1")
+    if args.offset < 0:
+        parser.error("--offset must be at least 0")
     if args.grid is not None and min(args.grid) < 1:
         parser.error("--grid: each side must be a positive number of voxels")
     from jaxskel.errors import ConfigError
 
     try:
-        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid)
+        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid, offset=args.offset)
     except ConfigError as err:
         parser.error(f"--prune: {err}")
     for method in result["total"]:

@@ -260,6 +260,8 @@ def _check_tree(parent: np.ndarray) -> None:
 PRUNE_FACTOR = 1.5
 PRUNE_MIN_LENGTH = 0.06  # metres, 4 voxels of 15 mm
 PRUNE_MIN_END_NODES = 5  # the template's end nodes: head, two hands, two feet
+PRUNE_RISE_WEIGHT = 0.5
+PRUNE_UPPER_BODY = 0.5
 
 
 def prune_graph(
@@ -267,6 +269,8 @@ def prune_graph(
     prune_factor: float = PRUNE_FACTOR,
     min_length: float = PRUNE_MIN_LENGTH,
     min_end_nodes: int = PRUNE_MIN_END_NODES,
+    rise_weight: float = PRUNE_RISE_WEIGHT,
+    upper_body: float = PRUNE_UPPER_BODY,
 ) -> SkeletalGraph:
     """Remove short end branches, one at a time, until none is left (paper §3.1, "a pruning step is
     used to remove very short branches").
@@ -278,9 +282,17 @@ def prune_graph(
 
     i.e. shorter than ``prune_factor`` times the local body thickness at the junction (the junction's
     scoop radius: a bump on the torso may be longer than one on an arm), and never shorter than
-    ``min_length`` metres. At each step the shortest short branch is removed (its nodes, not the
-    junction), then degrees and lengths are recomputed, so a junction left with degree 2 joins the two
-    remaining branches into one longer branch. Rules:
+    ``min_length`` metres. At each step the short branch of lowest rank is removed (its nodes, not
+    the junction), then degrees and lengths are recomputed, so a junction left with degree 2 joins
+    the two remaining branches into one longer branch. The rank is the branch's length, plus
+    ``rise_weight`` times the height its end rises above the junction (negative when it hangs
+    below) where the junction lies on the upper body: higher than ``upper_body`` times the root's
+    height above the graph's lowest node (z is up). Why: when tucked arms merge with the chest into
+    one blob, the blob's hands and elbows are all short branches of similar length (0.2-0.35 m), and
+    the elbows are a little longer; but the elbows hang down from the blob and the hands, held up
+    to the face or chest, rise from it. ``rise_weight=0`` ranks by length alone (the paper's
+    "remove very short branches"). Below the hips the rank is the length: where a foot splits at
+    the ankle, the real foot is the branch that points down. Rules:
 
     - a branch that reaches the root without meeting a junction (the root's branch, e.g. the head
       down to the shoulders, or the whole of a chain) is never pruned;
@@ -297,6 +309,10 @@ def prune_graph(
         prune_factor: threshold as a multiple of the junction's radius (default 1.5).
         min_length: the smallest threshold, metres (default 0.06, four 15 mm voxels).
         min_end_nodes: pruning never leaves fewer end nodes than this (default 5).
+        rise_weight: weight of a branch's rise above its junction in the removal order (default
+            0.5; 0: shortest first).
+        upper_body: junctions higher than this fraction of the root's height above the lowest node
+            rank their branches by rise as well (default 0.5).
 
     Returns:
         A new ``SkeletalGraph``: the remaining nodes renumbered in their old order (``parent[i] < i``
@@ -308,6 +324,10 @@ def prune_graph(
         raise InputError(f"prune_graph: min_length must be a finite number of metres >= 0, got {min_length!r}")
     if int(min_end_nodes) != min_end_nodes or min_end_nodes < 0:
         raise InputError(f"prune_graph: min_end_nodes must be an integer >= 0, got {min_end_nodes!r}")
+    if not (np.isfinite(rise_weight) and rise_weight >= 0):
+        raise InputError(f"prune_graph: rise_weight must be a finite number >= 0, got {rise_weight!r}")
+    if not (np.isfinite(upper_body) and 0 <= upper_body <= 1):
+        raise InputError(f"prune_graph: upper_body must be a fraction in [0, 1], got {upper_body!r}")
     n = graph.n_nodes
     if n <= 2:
         return graph
@@ -316,6 +336,9 @@ def prune_graph(
     step[1:] = np.linalg.norm(graph.positions[1:] - graph.positions[graph.parent[1:]], axis=1)
     step = step.tolist()
     radius = graph.radius.tolist()
+    height = graph.positions[:, 2].tolist()
+    lowest = min(height)
+    upper_from = lowest + upper_body * (height[0] - lowest)
     degree = graph.degree().tolist()
     alive = [True] * n
     owner = list(range(n))  # removed node -> the junction its branch hung from
@@ -333,8 +356,10 @@ def prune_graph(
                     break
             if degree[j] < 3:  # reached the root without a junction: the root's branch
                 continue
-            if length < max(min_length, prune_factor * radius[j]) and (best is None or length < best[0]):
-                best = (length, e, j)
+            if length < max(min_length, prune_factor * radius[j]):
+                rank = length + rise_weight * (height[e] - height[j]) if height[j] > upper_from else length
+                if best is None or rank < best[0]:
+                    best = (rank, e, j)
         if best is None:
             break
         _, e, junction = best

@@ -37,7 +37,8 @@ from jaxskel import carve, fit, match, scoop
 from jaxskel.camera import Rig
 from jaxskel.config import build
 from jaxskel.errors import InputError
-from jaxskel.graph import DEFAULT_MAX_NODES, PaddedGraph, SkeletalGraph, prune_graph
+from jaxskel.graph import (DEFAULT_MAX_NODES, PRUNE_FACTOR, PRUNE_MIN_END_NODES, PRUNE_MIN_LENGTH, PRUNE_RISE_WEIGHT,
+                           PRUNE_UPPER_BODY, PaddedGraph, SkeletalGraph, prune_graph)
 from jaxskel.grid import PAPER_SHAPE, PAPER_VOXEL_SIZE, GridSpec
 from jaxskel.skeleton import LABELLED_JOINTS, Template
 
@@ -52,9 +53,11 @@ GIRDLE_PRIOR_WEIGHT = 1.0
 class PruneParams:
     """Keyword arguments of :func:`jaxskel.graph.prune_graph` (a config's ``prune`` section)."""
 
-    prune_factor: float = 1.5
-    min_length: float = 0.06
-    min_end_nodes: int = 5
+    prune_factor: float = PRUNE_FACTOR
+    min_length: float = PRUNE_MIN_LENGTH
+    min_end_nodes: int = PRUNE_MIN_END_NODES
+    rise_weight: float = PRUNE_RISE_WEIGHT
+    upper_body: float = PRUNE_UPPER_BODY
 
 
 # Pruned graphs of whole bodies have ~45 nodes (134 Table 1 frames: median 46, at most 61), so

@@ -205,6 +205,48 @@ def test_prune_keeps_min_end_nodes():
     assert len(q.end_nodes()) == 2
 
 
+def _tucked_arm_body():
+    """Head (root, at the origin) down to a chest junction; on it an elbow stub hanging down 0.30 m,
+    a hand rising 0.24 m and a long arm; the spine to the hips, two legs, and at the end of one leg
+    an ankle junction with the foot pointing down 0.12 m and a stub beside the ankle 0.09 m. Every
+    node's radius is 0.25 m, so every branch under 0.375 m is short. Returns the graph and the
+    end nodes by name."""
+    chains = [
+        (0, (0, 0, -1), 17),  # head to the chest junction, node 17 (z = -0.51)
+        (17, (1, 0, -1), 10),  # elbow stub, end 27
+        (17, (0, 1, 1), 8),  # hand held up, end 35
+        (17, (-1, 0, 0), 20),  # the other arm, end 55
+        (17, (0, 0, -1), 16),  # spine to the hip junction, node 71
+        (71, (1, 0, -1), 30),  # leg, end 101
+        (71, (-1, 0, -1), 30),  # leg to the ankle junction, node 131
+        (131, (0, 0, -1), 4),  # the foot, end 135 (the lowest node)
+        (131, (1, 0, 0), 3),  # stub beside the ankle, end 138
+    ]
+    g = _graph_from_chains(chains)
+    g = SkeletalGraph(g.positions, g.parent, np.full(g.n_nodes, 0.25))
+    ends = {"elbow": 27, "hand": 35, "arm": 55, "leg": 101, "foot": 135, "ankle_stub": 138}
+    assert sorted(g.end_nodes()) == [0] + sorted(ends.values())
+    return g, ends
+
+
+def _kept(pruned, graph, ends):
+    """Names of the end nodes of ``graph`` that are still end nodes of ``pruned``."""
+    left = pruned.positions[pruned.end_nodes()]
+    return {name for name, e in ends.items() if np.min(np.linalg.norm(left - graph.positions[e], axis=1)) < 1e-12}
+
+
+def test_prune_removes_a_hanging_stub_on_the_upper_body_before_a_rising_one():
+    g, ends = _tucked_arm_body()
+    # ranks: ankle stub 0.09 (below the hips: length only), elbow 0.30 - 0.5 * 0.21 = 0.19, hand
+    # 0.24 + 0.5 * 0.17 = 0.33: the stub goes, its leg then reaches the foot, then the elbow goes
+    assert _kept(prune_graph(g), g, ends) == {"hand", "arm", "leg", "foot"}
+    # by length alone the hand (0.24 m) goes before the elbow (0.30 m)
+    assert _kept(prune_graph(g, rise_weight=0.0), g, ends) == {"elbow", "arm", "leg", "foot"}
+    # with the rise counted below the hips too, the foot (0.12 - 0.5 * 0.12 = 0.06) goes before the
+    # ankle stub (0.09): the leg then ends at the stub
+    assert _kept(prune_graph(g, upper_body=0.0), g, ends) == {"hand", "arm", "leg", "ankle_stub"}
+
+
 def test_prune_gives_voxels_of_removed_nodes_to_the_junction():
     g = _graph_from_chains([(0, (0, 0, -1), 10), (5, (1, 0, 0), 2)])
     voxels = np.arange(13 * 3).reshape(13, 3)
@@ -218,6 +260,7 @@ def test_prune_gives_voxels_of_removed_nodes_to_the_junction():
 
 def test_prune_rejects_bad_parameters():
     g = _graph_from_chains([(0, (0, 0, -1), 3)])
-    for kwargs in ({"prune_factor": -1.0}, {"min_length": float("nan")}, {"min_end_nodes": -1}):
+    for kwargs in ({"prune_factor": -1.0}, {"min_length": float("nan")}, {"min_end_nodes": -1},
+                   {"rise_weight": -0.1}, {"rise_weight": float("inf")}, {"upper_body": 1.5}):
         with pytest.raises(InputError):
             prune_graph(g, **kwargs)
