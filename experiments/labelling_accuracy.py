@@ -238,7 +238,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sequences", nargs="*", help="sequence names (default: the Table 1 sequences present)")
     parser.add_argument("--cmu-dir", help="the CMU folder (default: jaxskel.datasets.cmu_dir())")
     parser.add_argument("--prune", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes); repeatable")
+                        help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes, rise_weight, "
+                             "upper_body); repeatable")
     parser.add_argument("--offset", type=int, default=0,
                         help="start at this frame (default 0): --step 20 --offset 10 gives frames none of the "
                              "--step 20 (or 100) run has, to check a choice made on those on other frames")
