@@ -265,10 +265,10 @@ def test_box_attached_to_the_body_gives_a_status_and_exact_bone_lengths(scene, n
     "backpack",
     pytest.param("box_against_the_left_leg", marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
         "a box corner on the floor becomes an end node and is labelled FootR, the right foot FootL, and the "
-        "hands are swapped (59 cm off each); status stays 'ok'"))),
+        "hands are swapped (58 cm off each); status stays 'ok'"))),
     pytest.param("chair_seat_behind_the_legs", marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-        "the left foot, stepping back under the seat, merges with it: the seat's far back edge (56 cm "
-        "behind the foot) is the end node labelled FootL, the fitted foot is 43 cm off; status stays 'ok'"))),
+        "the left foot, stepping back under the seat, merges with it: the fitted left foot is 53 cm "
+        "off; status stays 'ok'"))),
 ])
 def test_box_attached_to_the_body_keeps_the_end_joints(scene, name):
     _, result = _attached(scene, name)
