@@ -128,10 +128,15 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int):
 def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
     ``init``, ``labelled``, ``mask``, ``left_axis``, mocap ``truth``), for frames labelled ``ok``."""
-    from jaxskel import camera, carve, datasets, match, mocap, pipeline, render, skeleton
+    import importlib.util
+
+    from jaxskel import datasets, match, mocap, pipeline, skeleton
     from jaxskel.graph import prune_graph
-    from jaxskel.grid import GridSpec
     from jaxskel.scoop import scoop_skeleton
+
+    spec = importlib.util.spec_from_file_location("_scoop_bench", Path(__file__).resolve().parent / "bench_scoop.py")
+    bench_scoop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_scoop)
 
     options = pipeline.PipelineOptions()
     out = []
@@ -142,10 +147,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
         descriptors = match.template_descriptors(template)
         truth = skeleton.cmu_joints(positions, names)
         for f in np.linspace(0, len(positions) - 1, n_per_sequence + 2)[1:-1].astype(int):
-            root = positions[f, 0, :2]
-            rig = camera.ring_rig(center_xy=tuple(root), target=(float(root[0]), float(root[1]), camera.RING_TARGET[2]))
-            grid = GridSpec().centered_at(root, 0.0)
-            occupancy = carve.carve_hull_numpy(render.render_silhouettes(rig, positions[f], names), rig, grid)
+            occupancy, grid = bench_scoop.carved_frame(positions[f], names)
             graph = prune_graph(scoop_skeleton(occupancy, grid, options.scoop).graph, **vars(options.prune))
             if graph.n_nodes > options.max_nodes:
                 continue

@@ -171,19 +171,27 @@ def cmu_hulls(n_per_sequence: int = 1, sequences=None):
     carved with the NumPy reference carve on the paper's grid centred under the subject (benchmark
     input only: the grid is placed from the mocap root). Needs the CMU data (``JAXSKEL_DATA``).
     Returns ``[(name, occupancy, grid)]``."""
-    from jaxskel import camera, carve, datasets, mocap, render
+    from jaxskel import datasets, mocap
 
     out = []
     for seq in sequences or datasets.TABLE1_SEQUENCES:
         skel, motion = mocap.load_cmu_trial(datasets.cmu_dir(), seq)
         positions, names = mocap.forward_kinematics(skel, motion)
         for f in np.linspace(0, len(positions) - 1, n_per_sequence).astype(int):
-            root = positions[f, 0, :2]
-            rig = camera.ring_rig(center_xy=tuple(root), target=(float(root[0]), float(root[1]), camera.RING_TARGET[2]))
-            grid = GridSpec().centered_at(root, 0.0)
-            occ = carve.carve_hull_numpy(render.render_silhouettes(rig, positions[f], names), rig, grid)
-            out.append((f"{seq}@{f}", occ, grid))
+            out.append((f"{seq}@{f}", *carved_frame(positions[f], names)))
     return out
+
+
+def carved_frame(points, names):
+    """One mocap frame's hull as the benchmarks carve it: exact silhouettes from the default
+    10-camera ring centred on the root, the NumPy reference carve on the paper's grid centred under
+    the root. Returns ``(occupancy, grid)``."""
+    from jaxskel import camera, carve, render
+
+    root = points[0, :2]
+    rig = camera.ring_rig(center_xy=tuple(root), target=(float(root[0]), float(root[1]), camera.RING_TARGET[2]))
+    grid = GridSpec().centered_at(root, 0.0)
+    return carve.carve_hull_numpy(render.render_silhouettes(rig, points, names), rig, grid), grid
 
 
 # ----------------------------------------------------------------------------- timing
