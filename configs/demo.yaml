@@ -10,3 +10,6 @@ rig:
 grid:
   shape: [96, 96, 128]
   voxel_size: 0.015
+  # Frames this grid cuts (raised hands, arms spread) are carved again on a larger grid of
+  # the same voxels; null: the paper's grid alone.
+  fallback_shape: [128, 128, 144]

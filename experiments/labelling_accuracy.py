@@ -37,7 +37,9 @@ left/right post-processing) and ``previous`` (the defaults before they were chos
 
 Run: ``python experiments/labelling_accuracy.py --step 100 --out FILE.json`` (about 200 frames,
 a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (graph.prune_graph);
-``--grid X Y Z`` another fine grid shape (default the paper's 96 x 96 x 128 voxels of 15 mm).
+``--grid X Y Z`` another fine grid shape, carved alone (default the paper's 96 x 96 x 128 voxels of 15
+mm, and :data:`jaxskel.pipeline.FALLBACK_GRID_SHAPE` for the frames that grid cuts; ``--no-fallback``:
+the paper's grid alone).
 """
 
 from __future__ import annotations
@@ -90,7 +92,7 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
 
 
 def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None,
-        offset: int = 0) -> dict:
+        offset: int = 0, fallback: bool = True) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig, build
@@ -104,8 +106,10 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     params = build(pipeline.PruneParams, {**dataclasses.asdict(options.prune), **(prune or {})}, None, "prune.")
     prune = dataclasses.asdict(params)
     options = dataclasses.replace(options, prune=params)
-    if grid_shape is not None:
-        options = dataclasses.replace(options, grid_shape=tuple(int(n) for n in grid_shape))
+    if grid_shape is not None:  # one grid alone
+        options = dataclasses.replace(options, grid_shape=tuple(int(n) for n in grid_shape), fallback_grid_shape=None)
+    if not fallback:
+        options = dataclasses.replace(options, fallback_grid_shape=None)
     methods = _methods()
     per_seq, frames_out = {}, []
     match_ms = {name: [] for name in methods}
@@ -169,6 +173,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
              for name in methods}
     return {
         "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "offset": offset,
+                       "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
                        "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
                        "prune": prune, "methods": {
                            "default": "MatchOptions()", "paper": "PAPER_OPTIONS, paths='bones'",
@@ -244,7 +249,10 @@ def main(argv=None) -> int:
                         help="start at this frame (default 0): --step 20 --offset 10 gives frames none of the "
                              "--step 20 (or 100) run has, to check a choice made on those on other frames")
     parser.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"),
-                        help="the fine grid's shape in voxels (default: the paper's 96 96 128)")
+                        help="the fine grid's shape in voxels, carved alone (default: the paper's 96 96 128, and "
+                             "the pipeline's fallback grid for the frames it cuts)")
+    parser.add_argument("--no-fallback", action="store_true",
+                        help="carve on the paper's grid alone, without the fallback grid for the frames it cuts")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
     if args.step < 1:
@@ -256,7 +264,8 @@ def main(argv=None) -> int:
     from jaxskel.errors import ConfigError
 
     try:
-        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid, offset=args.offset)
+        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid, offset=args.offset,
+                     fallback=not args.no_fallback)
     except ConfigError as err:
         parser.error(f"--prune: {err}")
     for method in result["total"]:

@@ -103,15 +103,22 @@ class RigConfig:
 
 @dataclasses.dataclass(frozen=True)
 class GridConfig:
-    """The fine voxel grid (paper: 96 x 96 x 128 voxels of 15 mm)."""
+    """The fine voxel grid (paper: 96 x 96 x 128 voxels of 15 mm).
+
+    ``fallback_shape``: a larger grid of the same voxels for the frames whose hull the first grid
+    cuts (``PipelineOptions.fallback_grid_shape``); null carves on ``shape`` alone.
+    """
 
     shape: tuple[int, int, int] = (96, 96, 128)
     voxel_size: float = 0.015
+    fallback_shape: tuple[int, int, int] | None = (128, 128, 144)
 
     def __post_init__(self):
         _check(self, {
             "shape": (lambda v: all(n >= 1 for n in v), "three positive voxel counts"),
             "voxel_size": (_positive, "a positive number of metres"),
+            "fallback_shape": (_optional(lambda v: all(n >= s for n, s in zip(v, self.shape)) and tuple(v) != tuple(self.shape)),
+                               "three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape alone"),
         })
 
 

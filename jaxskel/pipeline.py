@@ -11,7 +11,8 @@ Statuses (``PoseEstimate.status``, the first problem met, in pipeline order):
 - ``empty``: no occupied voxel in the capture area (empty silhouettes, or a person outside the
   rig's common field of view, :func:`jaxskel.carve.capture_grid`): no joints.
 - ``outside_grid``: the hull reaches a side or the top of the fine grid, so the person most likely
-  continues outside it (carving's ``cut``); the frame goes on with what the grid holds.
+  continues outside it (carving's ``cut``), and also that of the larger fallback grid where one is
+  set (``PipelineOptions.fallback_grid_shape``); the frame goes on with what the grid holds.
 - ``extra_volume``: carving found volume outside the fine grid that does not touch it (a second
   person or object, or ghost volume); the grid goes on the largest piece, the rest is left out
   and the frame goes on.
@@ -66,6 +67,12 @@ class PruneParams:
 # of compilations small (one per size and stage).
 SMALLEST_PADDED_SIZE = 64
 
+# A frame cut by the paper's 1.44 x 1.44 x 1.92 m grid (raised hands above 1.92 m, arms spread
+# wider than 1.44 m: 5.8 % of the Table 1 frames) is carved again on this grid of the same 15 mm
+# voxels, 1.92 x 1.92 x 2.16 m, where every Table 1 frame fits. Scooping does not depend on where a
+# grid sits, so a hull that fits both grids gives the same graph on either.
+FALLBACK_GRID_SHAPE = (128, 128, 144)
+
 
 def padded_sizes(max_nodes: int) -> tuple[int, ...]:
     """The padded graph sizes the estimator compiles for: 64, 128, ... doubling below ``max_nodes``,
@@ -86,14 +93,18 @@ def padded_size(n_nodes: int, max_nodes: int) -> int:
 class PipelineOptions:
     """Everything the estimator needs besides the rig and the template.
 
-    ``grid_shape``/``voxel_size``: the fine grid (paper: 96 x 96 x 128 of 15 mm). ``carve``: keyword
-    arguments of :func:`jaxskel.carve.make_carver`. ``scoop``, ``prune``, ``match``, ``fit``: each
+    ``grid_shape``/``voxel_size``: the fine grid (paper: 96 x 96 x 128 of 15 mm).
+    ``fallback_grid_shape``: a larger grid of the same voxels, carved only for a frame whose hull the
+    first grid cuts (default :data:`FALLBACK_GRID_SHAPE`; None: off, the paper's grid alone); the
+    frame keeps the larger grid's result. ``carve``: keyword arguments of :func:`jaxskel.carve.make_carver`
+    (for both grids). ``scoop``, ``prune``, ``match``, ``fit``: each
     stage's parameters. ``max_nodes``: the largest padded graph size; each graph is padded to the
     smallest of :func:`padded_sizes` that holds it (static: one compilation per size).
     """
 
     grid_shape: tuple[int, int, int] = PAPER_SHAPE
     voxel_size: float = PAPER_VOXEL_SIZE
+    fallback_grid_shape: tuple[int, int, int] | None = FALLBACK_GRID_SHAPE
     carve: tuple[tuple[str, Any], ...] = ()
     scoop: scoop.ScoopParams = scoop.ScoopParams()
     prune: PruneParams = PruneParams()
@@ -107,9 +118,24 @@ class PipelineOptions:
     fit: fit.FitParams = fit.FitParams(girdle_prior_weight=GIRDLE_PRIOR_WEIGHT)
     max_nodes: int = DEFAULT_MAX_NODES
 
+    def __post_init__(self):
+        fallback = self.fallback_grid_shape
+        if fallback is None:
+            return
+        grid = GridSpec(shape=tuple(self.grid_shape), voxel_size=self.voxel_size)  # validates both
+        try:
+            fallback = GridSpec(shape=fallback, voxel_size=self.voxel_size).shape
+        except InputError as error:
+            raise InputError(f"PipelineOptions.fallback_grid_shape: {error}") from None
+        if any(f < g for f, g in zip(fallback, grid.shape)) or fallback == grid.shape:
+            raise InputError(f"PipelineOptions.fallback_grid_shape: expected a grid larger than grid_shape {grid.shape} "
+                             f"(at least as many voxels along each axis), or None, got {self.fallback_grid_shape!r}")
+        object.__setattr__(self, "fallback_grid_shape", fallback)
+
 
 def options_from_sections(grid_shape=PAPER_SHAPE, voxel_size=PAPER_VOXEL_SIZE, carve=None, scoop=None, prune=None,
-                          match=None, fit=None, max_nodes: int = DEFAULT_MAX_NODES, path=None) -> PipelineOptions:
+                          match=None, fit=None, max_nodes: int = DEFAULT_MAX_NODES, path=None,
+                          fallback_grid_shape=FALLBACK_GRID_SHAPE) -> PipelineOptions:
     """PipelineOptions from plain mappings (config sections), each validated against its stage's dataclass."""
     from jaxskel import fit as fit_module
     from jaxskel import match as match_module
@@ -117,6 +143,7 @@ def options_from_sections(grid_shape=PAPER_SHAPE, voxel_size=PAPER_VOXEL_SIZE, c
 
     return PipelineOptions(
         grid_shape=tuple(grid_shape), voxel_size=float(voxel_size),
+        fallback_grid_shape=None if fallback_grid_shape is None else tuple(fallback_grid_shape),
         carve=tuple(sorted((carve or {}).items())),
         scoop=build(scoop_module.ScoopParams, scoop or {}, path, "scoop."),
         prune=build(PruneParams, prune or {}, path, "prune."),
@@ -185,7 +212,27 @@ class PoseEstimator:
         self.template = template
         self.options = options
         self.carver = carve.make_carver(rig, options.grid_shape, options.voxel_size, **dict(options.carve))
+        self._fallback_carver = None
         self.descriptors = match.template_descriptors(template)
+
+    @property
+    def fallback_carver(self) -> carve.Carver | None:
+        """The carver of ``options.fallback_grid_shape`` (None when off), built at its first use: most
+        sequences never need it."""
+        shape = self.options.fallback_grid_shape
+        if shape is not None and self._fallback_carver is None:
+            self._fallback_carver = carve.make_carver(self.rig, shape, self.options.voxel_size, **dict(self.options.carve))
+        return self._fallback_carver
+
+    def _carve(self, silhouettes) -> carve.CarveResult:
+        carved = carve.carve_frame(silhouettes, self.carver)
+        return self._refit(silhouettes, carved)
+
+    def _refit(self, silhouettes, carved: carve.CarveResult) -> carve.CarveResult:
+        """``carved`` itself, or the frame carved on the fallback grid when the first grid cut its hull."""
+        if carved.status != "cut" or self.options.fallback_grid_shape is None:
+            return carved
+        return carve.carve_frame(silhouettes, self.fallback_carver)
 
     def __call__(self, silhouettes) -> PoseEstimate:
         return self.estimate(silhouettes)
@@ -193,14 +240,14 @@ class PoseEstimator:
     def estimate(self, silhouettes) -> PoseEstimate:
         """Estimate the pose of one frame from its silhouettes ``(C, H, W)`` (bool or 0/1 uint8)."""
         start = time.perf_counter()
-        carved = carve.carve_frame(silhouettes, self.carver)
+        carved = self._carve(silhouettes)
         t_carve = time.perf_counter()
         return self._from_occupancy(carved, start, t_carve)
 
     def estimate_batch(self, silhouettes) -> list[PoseEstimate]:
         """Estimate frames ``(F, C, H, W)``: carving batched (vmap), the rest per frame."""
         start = time.perf_counter()
-        carved = carve.carve_batch(silhouettes, self.carver)
+        carved = [self._refit(silhouettes[f], result) for f, result in enumerate(carve.carve_batch(silhouettes, self.carver))]
         per_frame_s = (time.perf_counter() - start) / max(1, len(carved))
         results = []
         for frame in carved:
@@ -211,7 +258,7 @@ class PoseEstimator:
     def skeletal_graph(self, silhouettes) -> GraphEstimate:
         """Carve, scoop and prune one frame ``(C, H, W)`` with this estimator's compiled stages and
         parameters, without matching or fitting (for studies of the graph or of the labelling)."""
-        return self._graph(carve.carve_frame(silhouettes, self.carver))
+        return self._graph(self._carve(silhouettes))
 
     def _graph(self, carved: carve.CarveResult) -> GraphEstimate:
         opts = self.options

@@ -49,7 +49,7 @@ def test_run_missing_config(capsys):
 def test_run_config_with_an_unknown_key(capsys, in_tmp):
     (in_tmp / "bad.yaml").write_text("name: x\ngrid:\n  voxel_sise: 0.02\n")
     code, _, err = run_cli(capsys, "run", "bad.yaml")
-    assert_one_line_error(code, err, "bad.yaml:3: key 'grid.voxel_sise': unknown key (known: shape, voxel_size)")
+    assert_one_line_error(code, err, "bad.yaml:3: key 'grid.voxel_sise': unknown key (known: fallback_shape, shape, voxel_size)")
 
 
 def test_debug_shows_the_traceback(capsys, in_tmp):

@@ -721,6 +721,9 @@ def _config(tmp_path, text, name="c.yaml") -> Path:
     ("grid:\n  voxel_size: -0.015\n", "grid.voxel_size", 2, "expected a positive number of metres, got -0.015"),
     ("grid:\n  voxel_size: .nan\n", "grid.voxel_size", 2, "expected a positive number of metres, got nan"),
     ("grid:\n  shape: [96, 0, 128]\n", "grid.shape", 2, "expected three positive voxel counts"),
+    ("grid:\n  fallback_shape: [128, 64, 144]\n", "grid.fallback_shape", 2,
+     "expected three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape "
+     "alone, got (128, 64, 144)"),
     ("rig:\n  n_cameras: 0\n", "rig.n_cameras", 2, "expected an integer >= 1, got 0"),
     ("rig:\n  fov_deg: 200\n", "rig.fov_deg", 2, "expected a field of view in (0, 180) degrees"),
     ("data:\n  frame_step: 0\n", "data.frame_step", 2, "expected an integer >= 1, got 0"),
@@ -732,6 +735,25 @@ def test_config_errors_name_file_line_and_key(tmp_path, text, key, line, fragmen
     with raises(ConfigError, f"{path}:{line}: key '{key}': {fragment}") as info:
         config.load_config(path)
     assert (info.value.path, info.value.line, info.value.key) == (str(path), line, key)
+
+
+def test_a_grid_as_large_as_the_default_fallback_asks_for_a_larger_fallback_or_none(tmp_path):
+    path = _config(tmp_path, "grid:\n  shape: [128, 128, 144]\n")
+    with raises(ConfigError, f"{path}: key 'grid.fallback_shape': expected three voxel counts at least those of "
+                             "grid.shape (a larger grid), or null to carve on grid.shape alone, got (128, 128, 144)"):
+        config.load_config(path)
+    assert config.load_config(path, ["grid.fallback_shape=null"]).grid.fallback_shape is None
+    assert config.load_config(path, ["grid.fallback_shape=[160, 160, 160]"]).grid.fallback_shape == (160, 160, 160)
+
+
+def test_pipeline_options_reject_a_fallback_grid_no_larger_than_the_grid():
+    from jaxskel import pipeline
+
+    for shape in ((96, 96, 128), (128, 128, 100), (0, 128, 144)):
+        with raises(InputError, "fallback_grid_shape", "grid_shape (96, 96, 128)" if 0 not in shape else "shape"):
+            pipeline.PipelineOptions(fallback_grid_shape=shape)
+    assert pipeline.PipelineOptions(fallback_grid_shape=None).fallback_grid_shape is None
+    assert pipeline.PipelineOptions(fallback_grid_shape=(100, 100, 130)).fallback_grid_shape == (100, 100, 130)
 
 
 def test_config_error_in_an_extended_file_names_that_file(tmp_path):

@@ -13,6 +13,7 @@ notice and the xfail can go).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import pathlib
@@ -297,19 +298,77 @@ def _scaled(scene, factor):
     return points
 
 
-@pytest.mark.parametrize("case", ["taller_than_the_grid", "wider_than_the_grid"])
-def test_person_larger_than_the_grid_is_outside_grid(scene, case):
-    """A body scaled to 2.0 m (the fine grid is 1.92 m tall) or arms straight out sideways (1.7 m
-    span; the grid is 1.44 m wide): the hull reaches the grid's top or side, ``outside_grid``."""
-    points = _scaled(scene, 1.15) if case == "taller_than_the_grid" else scene.posed(humerus_rx=0.0, humerus_rz=90.0, radius_rx=0.0)
-    result = scene.estimate(("large", case), lambda: render.render_silhouettes(scene.rig, points, scene.names))
+LARGER_THAN_THE_PAPER_GRID = ["taller_than_the_grid", "wider_than_the_grid"]
+
+
+def _larger(scene, case, scale=1.15):
+    """A body scaled to 2.0 m (the paper's grid is 1.92 m tall) or arms straight out sideways (1.7 m
+    span; the grid is 1.44 m wide)."""
+    if case == "taller_than_the_grid":
+        return _scaled(scene, scale)
+    return scene.posed(humerus_rx=0.0, humerus_rz=90.0, radius_rx=0.0)
+
+
+@pytest.fixture(scope="module")
+def paper_grid_alone(scene):
+    """The scene's estimator without the fallback grid: the paper's grid alone."""
+    options = dataclasses.replace(pipeline.PipelineOptions(), fallback_grid_shape=None)
+    return pipeline.PoseEstimator(scene.rig, scene.template, options)
+
+
+@pytest.mark.parametrize("case", LARGER_THAN_THE_PAPER_GRID)
+def test_person_larger_than_the_paper_grid_is_outside_grid_on_it_alone(scene, paper_grid_alone, case):
+    """The hull reaches the paper grid's top or side: ``outside_grid``, and the frame goes on."""
+    points = _larger(scene, case)
+    result = paper_grid_alone(render.render_silhouettes(scene.rig, points, scene.names))
     check_frame(result, scene.template)
     assert result.status == "outside_grid" and result.carve_status == "outside_grid"
+    assert result.grid.shape == (96, 96, 128)
     occupancy = result.occupancy
     faces = occupancy[:, :, -1] if case == "taller_than_the_grid" else np.concatenate([occupancy[0], occupancy[-1]])
     assert faces.any()
     assert result.joints is not None
     assert np.all(errors(result, scene.truth(points), FEET) < LABEL_TOL)
+
+
+@pytest.mark.parametrize("case", LARGER_THAN_THE_PAPER_GRID)
+def test_person_larger_than_the_paper_grid_is_carved_whole_on_the_fallback_grid(scene, paper_grid_alone, case):
+    """The same frames with the default options: carved again on the 128 x 128 x 144 grid of the
+    same 15 mm voxels, which holds the whole hull (no voxel on its faces): the hull is the paper
+    grid's and more, voxel for voxel where both grids reach, and head, hands and feet are found."""
+    points = _larger(scene, case)
+    silhouettes = render.render_silhouettes(scene.rig, points, scene.names)
+    result = scene.estimate(("large", case), lambda: silhouettes)
+    check_frame(result, scene.template)
+    assert result.carve_status == "ok" and result.status == "ok"
+    assert result.grid.shape == pipeline.FALLBACK_GRID_SHAPE and result.grid.voxel_size == 0.015
+    occupancy = result.occupancy
+    assert not (occupancy[[0, -1]].any() or occupancy[:, [0, -1]].any() or occupancy[:, :, -1].any())
+    # Both grids lie on the capture area's voxel lattice: the paper grid's voxels are the same
+    # world voxels, carved by the same rule.
+    cut = paper_grid_alone(silhouettes)
+    offset = np.rint((np.asarray(cut.grid.origin) - np.asarray(result.grid.origin)) / 0.015).astype(int)
+    assert np.all(offset >= 0) and np.all(offset + np.array(cut.grid.shape) <= np.array(result.grid.shape)), offset
+    x, y, z = offset
+    inside = occupancy[x:x + 96, y:y + 96, z:z + 128]
+    np.testing.assert_array_equal(inside, cut.occupancy)
+    assert occupancy.sum() > cut.occupancy.sum()
+    # The labelled end nodes (the fit keeps the template's bone lengths, which the scaled body's are not).
+    labelled = pipeline.labelled_positions(result)[[LABELLED_JOINTS.index(j) for j in END_JOINTS]]
+    truth = scene.truth(points)[[JOINT_INDEX[j] for j in END_JOINTS]]
+    assert np.all(np.linalg.norm(labelled - truth, axis=1) < LABEL_TOL)
+
+
+def test_person_larger_than_the_fallback_grid_is_outside_grid(scene):
+    """Scaled to 2.3 m the body is taller than the fallback grid too (2.16 m): ``outside_grid``, on
+    the fallback grid, and the frame goes on."""
+    points = _larger(scene, "taller_than_the_grid", scale=1.32)
+    result = scene.estimate(("large", "taller_than_the_fallback"),
+                            lambda: render.render_silhouettes(scene.rig, points, scene.names))
+    check_frame(result, scene.template)
+    assert result.status == "outside_grid" and result.carve_status == "outside_grid"
+    assert result.grid.shape == pipeline.FALLBACK_GRID_SHAPE
+    assert result.occupancy[:, :, -1].any()
 
 
 def _shifted(scene, dx):
