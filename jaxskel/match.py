@@ -56,6 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from scipy.optimize import linear_sum_assignment
 
 from jaxskel.errors import InputError, describe_array
 from jaxskel.graph import PaddedGraph
@@ -720,26 +721,30 @@ _rescaled_jit = jax.jit(_rescaled, static_argnames=("cost",))
 def _hungarian(costs: np.ndarray, count: int, head_row: int | None) -> tuple[np.ndarray, float]:
     """Eq. 4's assignment of the first ``count`` rows to the END_JOINTS (``head_row``, if given, is the
     Head's); returns the row per joint (-1 where none) and the summed cost of the matches."""
-    from scipy.optimize import linear_sum_assignment
-
     n_joints = costs.shape[1]
     assign = np.full(n_joints, -1, dtype=np.int64)
     if count <= 0:
         return assign, 0.0
-    rows_free = np.arange(count)
-    first_col = 0
+    # A handful of rows: Python lists and one SciPy call cost less than NumPy's per-call overhead
+    # on arrays this small (this runs once per head hypothesis of every frame).
+    total = 0.0
     if head_row is not None and 0 <= head_row < count:
         assign[0] = head_row
-        rows_free = np.arange(count - 1)
-        rows_free[head_row:] += 1
+        total = float(costs[head_row, 0])
+        rows_free = [r for r in range(count) if r != head_row]
         first_col = 1
-    if rows_free.size:
+    else:
+        rows_free = list(range(count))
+        first_col = 0
+    if rows_free:
         block = costs[rows_free, first_col:]
-        block = np.where(np.isfinite(block), block, 1e30)
+        finite = np.isfinite(block)
+        if not finite.all():
+            block = np.where(finite, block, 1e30)
         rows, cols = linear_sum_assignment(block)
-        assign[cols + first_col] = rows_free[rows]
-    matched = np.flatnonzero(assign >= 0)
-    total = float(np.sum(costs[assign[matched], matched]))
+        for r, c in zip(rows.tolist(), cols.tolist()):
+            assign[c + first_col] = rows_free[r]
+            total += float(costs[rows_free[r], c + first_col])
     return assign, total
 
 
@@ -1261,7 +1266,7 @@ def label_graph(
         graph, template, n_slots, options.root_always_end, options.normalize_scale, options.cost,
         float(options.cost_param), gamma, n_hyp,
     )
-    packed = np.asarray(jax.device_get(packed), dtype=np.float64)
+    packed = np.asarray(packed, dtype=np.float64)
     n_joints = len(END_JOINTS)
     n_costs = n_hyp + 1 if options.normalize_scale else n_hyp
     sizes = (n_costs * n_slots * n_joints, n_joints, n_joints, 3, n_hyp, n_slots, n_slots, n_joints, n_slots * n_slots,
@@ -1298,9 +1303,9 @@ def label_graph(
         assigns[best], _ = _hungarian(costs_h, count, best if options.head_is_root else None)
     elif options.normalize_scale and assigns:
         order = orders[best]
-        packed = np.asarray(jax.device_get(_rescaled_jit(
+        packed = np.asarray(_rescaled_jit(
             full_matrix[np.ix_(order, order)].astype(np.float32), np.int32(count), template.rows, np.float32(scale_h),
-            options.cost, float(options.cost_param), gamma)), dtype=np.float64)
+            options.cost, float(options.cost_param), gamma), dtype=np.float64)
         rescaled = np.empty((n_slots, n_joints))
         rescaled[order] = packed[:n_slots * n_joints].reshape(n_slots, n_joints)
         costs_h = np.where(np.isnan(rescaled[:count]), np.inf, rescaled[:count])
@@ -1313,12 +1318,12 @@ def label_graph(
                        options.reject_depth, options.head_is_root)
     # Stage three reads a few of the fields; None leaves the others out of the call (every array
     # passed costs dispatch time), and the graph's arrays go in as stage one's device copies.
-    result = np.asarray(jax.device_get(_stage_three_packed_jit(
+    result = np.asarray(_stage_three_packed_jit(
         PaddedGraph(positions, None, mask, None),
         Geodesics(geo.depth, geo.ancestors, geo.end_nodes, None, None, None, geo.node_to_end, None, None, None),
         template, np.float32(scale_h), assign.astype(np.int32),
         options.left_right, options.arm_axis, options.arm_anchor, options.interior_hands,
-    )), dtype=np.float64)
+    ), dtype=np.float64)
     nodes, final_assign = result[:7].astype(np.int64), result[7:12].astype(np.int64)
     swaps, margins, left_axis = result[12:14] > 0.5, result[14:16], result[16:19]
     used = np.zeros(count, dtype=bool)
