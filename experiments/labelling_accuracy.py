@@ -26,7 +26,9 @@ Definitions
 - A frame whose carve is empty has no labels: it is wrong and not reachable.
 - Also reported: how far eq. 6's neck and pelvis nodes lie from the mocap Neck (base of the
   neck) and Pelvis (the root) in the frames whose five end joints are right, and in how many
-  frames the head came from a hypothesis other than the root (a raised hand was the highest voxel).
+  frames the head came from a hypothesis other than the root (a raised hand was the highest voxel),
+  and how many frames were carved on the fallback grid (``fallback_frames``; each frame's record
+  has its ``grid`` shape).
 - Statuses: the pipeline's names (:mod:`jaxskel.pipeline`): the carve's ``outside_grid`` or
   ``extra_volume`` when it reported one, else the labelling's (``ok``, ``rejected``,
   ``too_few_end_nodes``, ...), ``empty`` without voxels, ``too_many_nodes`` above the padded size.
@@ -115,6 +117,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     match_ms = {name: [] for name in methods}
     interior_m = {name: {"Neck": [], "Pelvis": []} for name in methods}
     start = time.perf_counter()
+    fallback_frames = 0  # frames carved on the fallback grid (the first grid cut them)
     for seq in sequences:
         cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)))
         skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
@@ -129,7 +132,8 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
             truth = truth_all[frame]
             staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
             carve_status = pipeline.CARVE_STATUS[staged.carved.status]
-            record = {"sequence": seq, "frame": frame, "carve": carve_status}
+            record = {"sequence": seq, "frame": frame, "carve": carve_status, "grid": list(staged.carved.grid.shape)}
+            fallback_frames += tuple(staged.carved.grid.shape) != tuple(options.grid_shape)
             graph, padded = staged.graph, staged.padded
             if padded is None:
                 status = staged.status
@@ -182,6 +186,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                                        "interior_hands=True, normalize_scale=True), paths='bones'"}},
         "sequences": per_seq,
         "total": total,
+        "fallback_frames": fallback_frames,
         "match_ms_median": {name: float(np.median(v)) if v else None for name, v in match_ms.items()},
         "interior_error_m": {name: {j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
                                     for j, e in v.items() if e} for name, v in interior_m.items()},
@@ -279,7 +284,7 @@ def main(argv=None) -> int:
         total = result["total"][method]
         print(f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
               "frames without an end node within 10 cm of: " + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items()))
-    print(f"\nwall time {result['wall_s']:.0f} s")
+    print(f"\nframes carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")

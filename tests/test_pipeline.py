@@ -123,3 +123,37 @@ def test_labels_and_fit_do_not_depend_on_the_padded_size(walk):
     assert labels[0].status == labels[1].status == "ok"
     joints = [estimator._fit(g, lab)[0] for g, lab in zip((small, full), labels)]
     np.testing.assert_allclose(joints[0], joints[1], atol=1e-4)
+
+
+def test_jumping_jacks_frames_the_paper_grid_cuts_are_labelled_on_the_fallback_grid(cmu_dir):
+    """13_29 frames 1300 and 1960: the raised or spread arms leave the paper's 96 x 96 x 128 grid
+    (``outside_grid``) and a hand is then labelled more than 10 cm off. Carved again on the
+    fallback grid, the whole hull fits and head, hands and feet are all within 10 cm."""
+    import dataclasses
+
+    from jaxskel import match
+
+    config = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=("13_29",)))
+    skel, positions, names = batch.load_sequence("cmu", "13_29", str(cmu_dir), 4.0)
+    rig = batch.sequence_rig(config, positions)
+    template = skeleton.template_from_asf(skel)
+    default = pipeline.PoseEstimator(rig, template)
+    alone = pipeline.PoseEstimator(rig, template, dataclasses.replace(pipeline.PipelineOptions(), fallback_grid_shape=None))
+    truth = skeleton.cmu_joints(positions, names)
+    ends = [JOINT_INDEX[j] for j in skeleton.END_JOINTS]
+    for frame in (1300, 1960):
+        silhouettes = render.render_silhouettes(rig, positions[frame], names)
+
+        def label_errors(estimator):
+            staged = estimator.skeletal_graph(silhouettes)
+            labels = match.label_graph(staged.padded, estimator.descriptors)
+            nodes = labels.nodes[:5]
+            found = np.where((nodes >= 0)[:, None], staged.graph.positions[np.maximum(nodes, 0)], np.inf)
+            return staged, np.linalg.norm(found - truth[frame, ends], axis=1)
+
+        cut, cut_errors = label_errors(alone)
+        assert cut.status == "outside_grid" and cut.carved.grid.shape == (96, 96, 128)
+        assert cut_errors.max() > LIMB_RADIUS_M, cut_errors
+        whole, errors = label_errors(default)
+        assert whole.status == "ok" and whole.carved.grid.shape == pipeline.FALLBACK_GRID_SHAPE
+        assert np.all(errors < LIMB_RADIUS_M), (frame, errors)
