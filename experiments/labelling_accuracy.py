@@ -27,8 +27,9 @@ Definitions
 - Also reported: how far eq. 6's neck and pelvis nodes lie from the mocap Neck (base of the
   neck) and Pelvis (the root) in the frames whose five end joints are right, and in how many
   frames the head came from a hypothesis other than the root (a raised hand was the highest voxel),
-  and how many frames were carved on the fallback grid (``fallback_frames``; each frame's record
-  has its ``grid`` shape).
+  how many frames were carved on the fallback grid (``fallback_frames``; each frame's record has
+  its ``grid`` shape), and the graphs' own quality (``graph_quality``): how many have exactly five
+  end nodes, and the distance from each true head, hand and foot to the nearest end node.
 - Statuses: the pipeline's names (:mod:`jaxskel.pipeline`): the carve's ``outside_grid`` or
   ``extra_volume`` when it reported one, else the labelling's (``ok``, ``rejected``,
   ``too_few_end_nodes``, ...), ``empty`` without voxels, ``too_many_nodes`` above the padded size.
@@ -118,6 +119,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     interior_m = {name: {"Neck": [], "Pelvis": []} for name in methods}
     start = time.perf_counter()
     fallback_frames = 0  # frames carved on the fallback grid (the first grid cut them)
+    five_ends, nearest_end_m = 0, []  # graphs with exactly five end nodes; true end joint -> nearest end node
     for seq in sequences:
         cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)))
         skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
@@ -135,6 +137,12 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
             record = {"sequence": seq, "frame": frame, "carve": carve_status, "grid": list(staged.carved.grid.shape)}
             fallback_frames += tuple(staged.carved.grid.shape) != tuple(options.grid_shape)
             graph, padded = staged.graph, staged.padded
+            if graph is not None:  # the graph's own quality, before any labelling
+                ends = graph.positions[graph.end_nodes()]
+                targets = truth[[skeleton.JOINT_INDEX[j] for j in END_JOINTS]]
+                five_ends += len(ends) == 5
+                if len(ends):
+                    nearest_end_m.extend(np.linalg.norm(ends[:, None] - targets[None], axis=-1).min(axis=0).tolist())
             if padded is None:
                 status = staged.status
                 for name in methods:
@@ -187,6 +195,9 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         "sequences": per_seq,
         "total": total,
         "fallback_frames": fallback_frames,
+        "graph_quality": {"five_end_nodes": five_ends, "frames": len(frames_out),
+                          "nearest_end_node_m": {"median": float(np.median(nearest_end_m)) if nearest_end_m else None,
+                                                 "p95": float(np.percentile(nearest_end_m, 95)) if nearest_end_m else None}},
         "match_ms_median": {name: float(np.median(v)) if v else None for name, v in match_ms.items()},
         "interior_error_m": {name: {j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
                                     for j, e in v.items() if e} for name, v in interior_m.items()},
@@ -284,7 +295,13 @@ def main(argv=None) -> int:
         total = result["total"][method]
         print(f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
               "frames without an end node within 10 cm of: " + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items()))
-    print(f"\nframes carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
+    quality = result["graph_quality"]
+    near = quality["nearest_end_node_m"]
+    if near["median"] is not None:
+        print(f"\ngraphs with exactly five end nodes: {quality['five_end_nodes']} of {quality['frames']}; a true head, "
+              f"hand or foot to the nearest end node: median {100 * near['median']:.1f} cm, 95th percentile "
+              f"{100 * near['p95']:.1f} cm")
+    print(f"frames carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")
