@@ -89,7 +89,8 @@ def _figures(config, out: Path, per_sequence: dict, metrics: dict) -> None:
 
 def _print_summary(config, metrics, errors=()) -> None:
     total = metrics["total"]
-    print(f"\n{config.name}: {total['frames']} frames, {total['failed']} failed, statuses {total.get('status_counts', {})}")
+    print(f"\n{config.name}: {total['frames']} frames, {total['failed']} failed, statuses {total.get('status_counts', {})}, "
+          f"grids {total.get('grid_counts', {})}")
     if errors:
         print(f"{len(errors)} frames raised; first: {errors[0]}")
     print(evaluate.table1_markdown(metrics))

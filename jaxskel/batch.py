@@ -157,15 +157,18 @@ def process_chunk(chunk: Chunk) -> dict:
     n = len(chunk.frames)
     estimate = np.full((n, len(JOINTS), 3), np.nan)
     times = np.full((n, len(STAGES)), np.nan)
-    status, messages = [], []
+    status, messages, grids = [], [], []
     for k, frame in enumerate(chunk.frames):
         messages.append("")
+        grids.append("")
         try:
             silhouettes = render.render_silhouettes(rig, positions[frame], names)
             silhouettes = noise.corrupt_silhouettes(silhouettes, chunk.config.noise, rig, positions[frame], names,
                                                     key=(chunk.sequence, frame))
             result = estimator(silhouettes)
             status.append(result.status)
+            if result.grid is not None:  # the fallback grid's shape where the first grid cut the hull
+                grids[-1] = "x".join(str(n) for n in result.grid.shape)
             if result.joints is not None:
                 estimate[k] = result.joints
             times[k] = [result.times_ms.get(s, np.nan) for s in STAGES]
@@ -180,6 +183,7 @@ def process_chunk(chunk: Chunk) -> dict:
         "truth": truth_all[list(chunk.frames)],
         "times_ms": times,
         "messages": np.asarray(messages, dtype=str),
+        "grid": np.asarray(grids, dtype=str),
     }
 
 
@@ -214,7 +218,7 @@ def load_chunk(path: Path) -> dict:
 
 
 FRAME_COLUMNS = (
-    ["sequence", "frame", "status", "ok"]
+    ["sequence", "frame", "status", "ok", "grid"]
     + [f"err_{j}" for j in JOINTS]
     + [f"{kind}_{j}_{a}" for kind in ("est", "gt") for j in JOINTS for a in "xyz"]
     + [f"ms_{s}" for s in STAGES]
@@ -229,7 +233,8 @@ def frames_table(sequence: str, parts: list[dict]) -> list[dict]:
         errors = 1000.0 * np.linalg.norm(part["estimate"] - part["truth"], axis=-1)
         for k, frame in enumerate(part["frames"]):
             ok = bool(np.all(np.isfinite(part["estimate"][k])))
-            row = {"sequence": sequence, "frame": int(frame), "status": str(part["status"][k]), "ok": int(ok)}
+            row = {"sequence": sequence, "frame": int(frame), "status": str(part["status"][k]), "ok": int(ok),
+                   "grid": str(part["grid"][k]) if "grid" in part else ""}
             for j, joint in enumerate(JOINTS):
                 row[f"err_{joint}"] = float(errors[k, j])
                 for a, axis in enumerate("xyz"):
@@ -262,6 +267,7 @@ def read_frames_csv(path: Path) -> dict:
         "errors_mm": np.array([[float(r[f"err_{j}"]) for j in JOINTS] for r in rows]).reshape(-1, len(JOINTS)),
         "times_ms": np.array([[float(r[f"ms_{s}"]) for s in STAGES] for r in rows]).reshape(-1, len(STAGES)),
         "messages": [r.get("message", "") for r in rows],
+        "grid": [r.get("grid", "") for r in rows],
     }
 
 

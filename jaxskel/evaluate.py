@@ -46,11 +46,13 @@ def joint_errors_mm(estimate: Float[np.ndarray, "F J 3"], truth: Float[np.ndarra
     return 1000.0 * np.linalg.norm(np.asarray(estimate) - np.asarray(truth), axis=-1)
 
 
-def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Iterable[str] | None = None) -> dict:
+def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Iterable[str] | None = None,
+              grids: Iterable[str] | None = None) -> dict:
     """The metrics.json block of one sequence (or of all frames pooled).
 
     ``errors_mm`` rows of failed frames are ignored (they may hold NaN); ``ok`` marks frames with an
-    estimate.
+    estimate. ``grids``: each frame's fine grid shape ("96x96x128"; the fallback grid's where the
+    first one cut the hull), counted in ``grid_counts``.
     """
     errors_mm = np.asarray(errors_mm, dtype=np.float64)
     ok = np.asarray(ok, dtype=bool)
@@ -59,6 +61,8 @@ def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Ite
     block = {"frames": n, "evaluated": int(ok.sum()), "failed": int(n - ok.sum())}
     if statuses is not None:
         block["status_counts"] = dict(sorted(Counter(statuses).items()))
+    if grids is not None:
+        block["grid_counts"] = dict(sorted(Counter(g for g in grids if g).items()))
     limb_errors = {}
     for joint in LIMB_JOINTS:
         column = errors_mm[:, JOINTS.index(joint)]
@@ -97,12 +101,13 @@ def build_metrics(per_sequence: Mapping[str, Mapping], timing_ms: Mapping[str, f
     """metrics.json from per-sequence arrays: each value has ``errors_mm (F,J)``, ``ok (F,)``, ``status``."""
     sequences = {}
     for name, seq in per_sequence.items():
-        sequences[name] = summarize(seq["errors_mm"], seq["ok"], seq.get("status"))
+        sequences[name] = summarize(seq["errors_mm"], seq["ok"], seq.get("status"), seq.get("grid"))
     if per_sequence:
         errors = np.concatenate([np.asarray(s["errors_mm"], dtype=np.float64).reshape(-1, len(JOINTS)) for s in per_sequence.values()])
         ok = np.concatenate([np.asarray(s["ok"], dtype=bool) for s in per_sequence.values()])
         statuses = [st for s in per_sequence.values() for st in (s.get("status") or [])]
-        total = summarize(errors, ok, statuses or None)
+        grids = [g for s in per_sequence.values() for g in (s.get("grid") or [])]
+        total = summarize(errors, ok, statuses or None, grids or None)
     else:
         total = summarize(np.zeros((0, len(JOINTS))), np.zeros(0, bool))
     return {"sequences": sequences, "total": total, "timing_ms": dict(timing_ms or {})}

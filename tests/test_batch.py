@@ -122,3 +122,23 @@ def test_killed_run_resumes_to_the_same_metrics(cmu_dir, tmp_path):
     clean = tmp_path / "clean"
     subprocess.run(args + ["--out", str(clean)], env=env, cwd=REPO, check=True)
     assert (killed / "metrics.json").read_bytes() == (clean / "metrics.json").read_bytes()
+
+
+def test_frames_carved_on_the_fallback_grid_are_recorded(tmp_path):
+    """A grid of 0.72 x 0.72 x 0.96 m cuts every frame of the built-in walk (a 1.7 m body): each
+    frame is carved again on the 96 x 96 x 128 fallback, and the per-frame table and metrics say
+    so; without the fallback every frame keeps the small grid and is ``outside_grid``."""
+    demo = REPO / "configs" / "demo.yaml"
+    small = ["data.builtin_seconds=1.0", "data.frame_step=10", "report_timing=false", "grid.shape=[48, 48, 64]"]
+    with_fallback = _runner().run_config(demo, overrides=small + ["grid.fallback_shape=[96, 96, 128]"],
+                                         out_dir=tmp_path / "fallback", workers=1, progress=False)
+    alone = _runner().run_config(demo, overrides=small + ["grid.fallback_shape=null"], out_dir=tmp_path / "alone",
+                                 workers=1, progress=False)
+    n = with_fallback["total"]["frames"]
+    assert n == alone["total"]["frames"] >= 3
+    assert with_fallback["total"]["grid_counts"] == {"96x96x128": n}
+    assert "outside_grid" not in with_fallback["total"]["status_counts"]
+    assert alone["total"]["grid_counts"] == {"48x48x64": n}
+    assert alone["total"]["status_counts"] == {"outside_grid": n}
+    with open(tmp_path / "fallback" / "frames" / "builtin.csv", newline="") as f:
+        assert [row["grid"] for row in csv.DictReader(f)] == ["96x96x128"] * n
