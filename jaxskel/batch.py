@@ -168,7 +168,7 @@ def process_chunk(chunk: Chunk) -> dict:
             result = estimator(silhouettes)
             status.append(result.status)
             if result.grid is not None:  # the fallback grid's shape where the first grid cut the hull
-                grids[-1] = "x".join(str(n) for n in result.grid.shape)
+                grids[-1] = "x".join(str(side) for side in result.grid.shape)
             if result.joints is not None:
                 estimate[k] = result.joints
             times[k] = [result.times_ms.get(s, np.nan) for s in STAGES]

@@ -226,9 +226,9 @@ class PoseEstimator:
 
     def _carve(self, silhouettes) -> carve.CarveResult:
         carved = carve.carve_frame(silhouettes, self.carver)
-        return self._refit(silhouettes, carved)
+        return self._recarve_if_cut(silhouettes, carved)
 
-    def _refit(self, silhouettes, carved: carve.CarveResult) -> carve.CarveResult:
+    def _recarve_if_cut(self, silhouettes, carved: carve.CarveResult) -> carve.CarveResult:
         """``carved`` itself, or the frame carved on the fallback grid when the first grid cut its hull."""
         if carved.status != "cut" or self.options.fallback_grid_shape is None:
             return carved
@@ -247,7 +247,7 @@ class PoseEstimator:
     def estimate_batch(self, silhouettes) -> list[PoseEstimate]:
         """Estimate frames ``(F, C, H, W)``: carving batched (vmap), the rest per frame."""
         start = time.perf_counter()
-        carved = [self._refit(silhouettes[f], result) for f, result in enumerate(carve.carve_batch(silhouettes, self.carver))]
+        carved = [self._recarve_if_cut(silhouettes[f], result) for f, result in enumerate(carve.carve_batch(silhouettes, self.carver))]
         per_frame_s = (time.perf_counter() - start) / max(1, len(carved))
         results = []
         for frame in carved:
