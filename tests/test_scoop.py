@@ -62,7 +62,7 @@ def _capsule(occ, a, b, radius):
     hi = np.minimum(np.ceil(np.maximum(a, b) + radius).astype(int) + 1, GRID.shape)
     p = np.stack(np.meshgrid(*(np.arange(l, h) for l, h in zip(lo, hi)), indexing="ij"), axis=-1).astype(float)
     ab = b - a
-    t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1)
+    t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1) if ab @ ab > 0 else np.zeros(p.shape[:-1])  # a == b: a ball
     d = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
     occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= d <= radius
 
@@ -110,6 +110,41 @@ def test_y_gives_one_branch_node_and_three_end_nodes_at_the_tips(block):
         assert np.all(_nearest(g.positions[ends], tip_points) <= TIP_TOL)
         # the branch node lies near the junction, not out in an arm (within a few radii)
         assert np.linalg.norm(g.positions[g.branch_nodes()[0]] - GRID.index_to_world(junction)) < 12 * VOX
+
+
+@pytest.mark.parametrize("block", BLOCKS)
+@pytest.mark.parametrize("tilt", [0.0, 60.0, 90.0])
+def test_bent_head_root_is_the_crown_not_the_highest_voxel(block, tilt):
+    # A torso with arms out sideways and a neck that leans forward (+y) by ``tilt`` degrees into a
+    # head ball of radius R. The crown, the ball's point along the neck, is the head's tip; the
+    # highest voxel lies 2 R sin(tilt / 2) from it (R = 10.5 cm at 90 degrees: 14.8 cm).
+    occ = np.zeros(GRID.shape, bool)
+    shoulders = np.array([48.0, 40.0, 80.0])
+    _capsule(occ, shoulders, shoulders - [0, 0, 50], 8)  # torso
+    _capsule(occ, shoulders, shoulders + [30, 0, -6], 3)  # arms
+    _capsule(occ, shoulders, shoulders + [-30, 0, -6], 3)
+    t = np.deg2rad(tilt)
+    direction = np.array([0.0, np.sin(t), np.cos(t)])
+    r = 7
+    neck = shoulders + [0, 0, 8]  # the top of the torso
+    centre = neck + 14 * direction
+    _capsule(occ, neck, centre, 3)  # neck
+    _capsule(occ, centre, centre, r)  # head
+    crown = GRID.index_to_world(centre + r * direction)
+    res = scoop_skeleton(occ, GRID, ScoopParams(block=block))
+    g = res.graph
+    seed = GRID.index_to_world(np.array(res.seed))
+    assert np.count_nonzero(g.parent == 0) == 1  # the root is the head's end node
+    assert np.linalg.norm(seed - crown) == pytest.approx(2 * r * VOX * np.sin(t / 2), abs=1.5 * VOX)
+    # within three voxels of the crown: the root is the centroid of a one-voxel cap just inside the
+    # ball, around its point farthest from the anchor; the anchor lies in the torso, below the neck's
+    # line, which turns that point up to about 20 degrees from the crown at 90 degrees of tilt
+    assert np.linalg.norm(g.positions[0] - crown) <= 3 * VOX
+    # the head's end node is the root: pruning keeps it where it is
+    np.testing.assert_allclose(prune_graph(g).positions[0], g.positions[0])
+    # the highest voxel stays the root's position with the rule switched off
+    off = scoop_skeleton(occ, GRID, ScoopParams(block=block, root_tip_radius=0.0)).graph
+    np.testing.assert_allclose(off.positions[0], seed)
 
 
 @pytest.mark.parametrize("pose,yaw", [("t", 45.0), ("walk", 0.0), ("walk", 60.0)])
@@ -348,6 +383,10 @@ def test_invariants_on_random_blobs(seed, block, density):
     assert res.n_scooped == np.count_nonzero(g.node_of_voxel >= 0)
     assert _is_tree(g) and np.all(g.parent[1:] < np.arange(1, g.n_nodes))
     assert np.all(np.isfinite(g.positions)) and np.all(g.radius >= 0)
-    np.testing.assert_allclose(g.positions[0], GRID.index_to_world(np.array(res.seed)))
+    seed_world = GRID.index_to_world(np.array(res.seed))
+    if np.count_nonzero(g.parent == 0) == 1:  # an end: at its branch's tip, near the seed
+        assert np.linalg.norm(g.positions[0] - seed_world) <= ScoopParams().root_tip_radius
+    else:
+        np.testing.assert_allclose(g.positions[0], seed_world)
     p = prune_graph(g)
     assert _is_tree(p) and len(p.end_nodes()) >= min(5, len(g.end_nodes()))
