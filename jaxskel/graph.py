@@ -1,6 +1,7 @@
 """The skeletal graph: a tree of nodes in world metres, its padded fixed-size form, and pruning.
 
-Node 0 is the root: the node at the scooping seed (the highest occupied voxel, the top of the head).
+Node 0 is the root: the scooping seed's node (the highest occupied voxel; for a root with one child,
+the head, the tip of its branch: the crown, even when the head is bent; see ``jaxskel.scoop``).
 
 ``SkeletalGraph`` is the NumPy form that ``scoop_skeleton`` returns and ``prune_graph`` cleans;
 ``SkeletalGraph.to_padded`` gives the fixed-size ``PaddedGraph`` (JAX arrays) that the jitted stages
@@ -46,7 +47,7 @@ def _readonly(a, dtype) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SkeletalGraph:
-    """A skeletal graph: a tree of ``N`` nodes, node 0 the root (the seed at the top of the head).
+    """A skeletal graph: a tree of ``N`` nodes, node 0 the root (the scooping seed's node, the head).
 
     Attributes:
         positions: ``(N, 3)`` float64, node positions in world metres.

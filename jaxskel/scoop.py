@@ -52,10 +52,12 @@ over layer components (~10^2..10^3) and clusters (~10^2):
    End nodes are placed at the tip instead, so that they mark hands, feet and head rather than a
    point a scoop short of them: the centroid of the end cluster's blocks that lie within one block
    of its block farthest from the parent node. The root is the seed voxel's centre, unless it is
-   an end (one child, the head): then it too is placed at its branch's tip, the centroid of the
-   voxels within one voxel of the farthest from the neck, among the voxels within
-   ``root_tip_radius`` (0.12 m) of the seed (``_root_tip``). The highest voxel is the crown only
-   while the head is upright; bent forward 60-90 degrees, the crown lies 10-14 cm from it.
+   an end (one child, the head): the highest voxel is the top of the head only while the head is
+   upright, and bent forward 60-90 degrees (boxing) the head's own tip along the neck, the crown,
+   lies 10-14 cm from it. The root is then placed at the crown, the head's point farthest from the
+   neck (``_crown``: among the voxels within ``crown_radius``, 0.16 m, of the seed, measured from
+   the point 0.16 m down the head's branch), and the chain of nodes between it and that point
+   joins the root, so that the graph's distances from the head run from the crown.
 7. **Scoop radius.** Each node's radius is the distance (metres) from the node to the farthest voxel
    of its cluster.
 
@@ -168,17 +170,18 @@ class ScoopParams:
             of ``R / sqrt(3)`` = 0.58 R). A scoop is never thinner than one block layer.
         min_component_voxels: frontier components holding, with all beyond them, fewer voxels than
             this are dropped (default 10: single-voxel carving noise and tiny bumps).
-        root_tip_radius: metres. A root with one child (the head) is placed at the tip of its branch
-            among the voxels within this distance of the seed (module docstring, step 6); 0 keeps it
-            at the seed voxel. Default 0.12: a head's size, so that the tip is found on a head bent
-            as far as 90 degrees (the tip then lies about 0.14 m from the highest voxel) without
-            reaching the shoulders.
+        crown_radius: metres. A root with one child (the head) is placed at the head's crown: its
+            point farthest from the neck, among the voxels within this distance of the highest
+            voxel, measured from the point of the head's branch this far along it (module
+            docstring, step 6). Default 0.16: the crown of a head bent 90 degrees lies about 0.14 m
+            from the highest voxel, and the point 0.16 m down the branch is about the neck. 0: the
+            root stays at the highest voxel (the paper's seed).
     """
 
     block: int = 2
     step_factor: float = 0.6
     min_component_voxels: int = 10
-    root_tip_radius: float = 0.16
+    crown_radius: float = 0.16
 
     def __post_init__(self):
         if isinstance(self.block, bool) or self.block not in (1, 2):
@@ -187,11 +190,11 @@ class ScoopParams:
             raise InputError(f"ScoopParams.step_factor: expected a positive finite number, got {self.step_factor!r}")
         if int(self.min_component_voxels) != self.min_component_voxels or self.min_component_voxels < 1:
             raise InputError(f"ScoopParams.min_component_voxels: expected an integer >= 1, got {self.min_component_voxels!r}")
-        if not (isinstance(self.root_tip_radius, (int, float)) and not isinstance(self.root_tip_radius, bool)
-                and np.isfinite(self.root_tip_radius) and self.root_tip_radius >= 0):
-            raise InputError(f"ScoopParams.root_tip_radius: expected a finite number of metres >= 0, got {self.root_tip_radius!r}")
+        if not (isinstance(self.crown_radius, (int, float)) and not isinstance(self.crown_radius, bool)
+                and np.isfinite(self.crown_radius) and self.crown_radius >= 0):
+            raise InputError(f"ScoopParams.crown_radius: expected a finite number of metres >= 0, got {self.crown_radius!r}")
         object.__setattr__(self, "block", int(self.block))
-        object.__setattr__(self, "root_tip_radius", float(self.root_tip_radius))
+        object.__setattr__(self, "crown_radius", float(self.crown_radius))
         object.__setattr__(self, "step_factor", float(self.step_factor))
         object.__setattr__(self, "min_component_voxels", int(self.min_component_voxels))
 
@@ -406,8 +409,17 @@ def scoop_skeleton(
         pos[ends] = _tips(ends, cl_parent_arr, pos, cluster_of, fb, bsum, bcount, b)
     block_node = np.full(n_blocks, -2, np.int64)  # -2: discarded component, -1: dropped
     block_node[reached_b] = cluster_of[fbr]
-    if params.root_tip_radius > 0 and n_nodes > 1 and np.count_nonzero(cl_parent_arr == 0) == 1:
-        pos[0] = _root_tip(cl_parent_arr, pos, ccount, block_node, vb, (x, y, z), params.root_tip_radius / grid.voxel_size)
+    if params.crown_radius > 0 and n_nodes > 2 and np.count_nonzero(cl_parent_arr == 0) == 1:
+        pos[0], merged = _crown(cl_parent_arr, pos, ccount, block_node, vb, (x, y, z), params.crown_radius / grid.voxel_size)
+        if merged:  # the head's chain between the crown and the neck joins the root (step 6)
+            keep = np.ones(n_nodes, bool)
+            keep[merged] = False
+            new_index = np.cumsum(keep) - 1
+            new_index[~keep] = 0
+            cl_parent_arr = np.where(cl_parent_arr > 0, new_index[np.maximum(cl_parent_arr, 0)], cl_parent_arr)[keep]
+            block_node = np.where(block_node >= 0, new_index[np.maximum(block_node, 0)], block_node)
+            pos = pos[keep]
+            n_nodes = int(keep.sum())
 
     # 7. scoop radius, exactly, per block: the squared distance from a node p to the voxel at offset
     # o (0/1 per axis) of a block at base q is |q - p|^2 + (2 (q - p) + 1) . o, so one small matrix
@@ -488,17 +500,23 @@ def _tips(ends, cl_parent, pos, cluster_of, fb, bsum, bcount, b):
     return np.stack([np.bincount(er[cap], weights=s[cap], minlength=ends.size) / n_cap for s in sums], axis=1)
 
 
-def _root_tip(cl_parent, pos, count, block_node, vb, xyz, reach):
-    """Tip of the root's branch (voxel units), for a root with one child: the centroid of the voxels
-    within one voxel of the farthest from the anchor, among the voxels within ``reach`` voxels of the
-    seed that belong to the nodes on the way to it. The way runs from the root into the child whose
-    subtree holds the most voxels (the body, not a bump), and the anchor is its first node farther
-    than ``reach`` from the seed (on a head: about the upper neck).
+def _crown(cl_parent, pos, count, block_node, vb, xyz, reach):
+    """The crown of the head (voxel units), for a root with one child, and the head's chain nodes to
+    merge into the root.
 
-    The seed is the highest voxel, which is the top of the head only while the head is upright: bent
-    forward by 60-90 degrees, the head's own tip (the crown, along the neck's direction) lies 10-14 cm
-    from it. Measured from the neck, the crown is the farthest point of the head whichever way it is
-    bent, as a limb's tip is of its limb (``_tips``)."""
+    The way runs from the root into the child whose subtree holds the most voxels (the body, not a
+    bump); the anchor is its point at path length ``reach`` from the seed (on a head: about the
+    neck). The crown is the apex of the cap of voxels within one voxel of the farthest from the
+    anchor, among the voxels within ``reach`` of the seed that belong to the nodes on the way: the
+    point in the cap's direction from the anchor, as far as its farthest voxel (the cap's centroid
+    would lie a voxel inside the surface). The nodes merged are those of the way before the anchor
+    that have exactly one child: with the root moved to the crown they would leave its first edge
+    running back across the head.
+
+    Why: the seed is the highest voxel, which is the top of the head only while the head is upright.
+    Bent forward by 60-90 degrees, the head's own tip (the crown, along the neck's direction) lies
+    10-14 cm from it. Measured from the neck, the crown is the farthest point of the head, as a
+    limb's tip is of its limb (``_tips``)."""
     n = cl_parent.size
     parent = cl_parent.tolist()
     subtree = count.tolist()
@@ -507,19 +525,32 @@ def _root_tip(cl_parent, pos, count, block_node, vb, xyz, reach):
         subtree[parent[k]] += subtree[k]
         children[parent[k]].append(k)
     seed = pos[0]
-    way, anchor = [0], 0
-    while children[anchor]:
-        anchor = max(children[anchor], key=subtree.__getitem__)
-        if np.sum((pos[anchor] - seed) ** 2) > reach * reach:
+    way, k, walked = [0], 0, 0.0
+    anchor = seed
+    while children[k]:
+        nxt = max(children[k], key=subtree.__getitem__)
+        step = float(np.linalg.norm(pos[nxt] - pos[k]))
+        if walked + step >= reach:  # the point of the way at path length ``reach`` from the seed
+            anchor = pos[k] + (reach - walked) / step * (pos[nxt] - pos[k])
+            way.append(nxt)
             break
-        way.append(anchor)
+        walked += step
+        k = nxt
+        way.append(k)
+        anchor = pos[k]
     on_way = np.zeros(n + 2, bool)  # block_node -2 and -1 index the two extra slots: never on the way
     on_way[way] = True
     pick = np.flatnonzero(np.take(on_way, block_node)[vb])
     v = np.stack([c[pick] for c in xyz], axis=1).astype(np.float64)
     v = v[np.sum((v - seed) ** 2, axis=1) <= reach * reach]
-    d = np.linalg.norm(v - pos[anchor], axis=1)
-    return v[d >= d.max() - 1.0].mean(axis=0)
+    d = np.linalg.norm(v - anchor, axis=1)
+    toward = v[d >= d.max() - 1.0].mean(axis=0) - anchor
+    merged = []
+    for k in way[1:-1]:
+        if len(children[k]) != 1:
+            break
+        merged.append(k)
+    return anchor + d.max() * toward / np.linalg.norm(toward), merged
 
 
 def _walk(fparent, fdepth, fcount, fthick, min_voxels):

@@ -114,7 +114,7 @@ def test_y_gives_one_branch_node_and_three_end_nodes_at_the_tips(block):
 
 @pytest.mark.parametrize("block", BLOCKS)
 @pytest.mark.parametrize("tilt", [0.0, 60.0, 90.0])
-def test_bent_head_root_is_the_crown_not_the_highest_voxel(block, tilt):
+def test_a_bent_head_is_rooted_at_its_crown_not_the_highest_voxel(block, tilt):
     # A torso with arms out sideways and a neck that leans forward (+y) by ``tilt`` degrees into a
     # head ball of radius R. The crown, the ball's point along the neck, is the head's tip; the
     # highest voxel lies 2 R sin(tilt / 2) from it (R = 10.5 cm at 90 degrees: 14.8 cm).
@@ -127,24 +127,33 @@ def test_bent_head_root_is_the_crown_not_the_highest_voxel(block, tilt):
     direction = np.array([0.0, np.sin(t), np.cos(t)])
     r = 7
     neck = shoulders + [0, 0, 8]  # the top of the torso
-    centre = neck + 14 * direction
+    centre = neck + 20 * direction
     _capsule(occ, neck, centre, 3)  # neck
     _capsule(occ, centre, centre, r)  # head
     crown = GRID.index_to_world(centre + r * direction)
+    highest = GRID.index_to_world(np.array(np.unravel_index(np.flatnonzero(occ)[np.argmax(occ.nonzero()[2])], occ.shape)))
+    assert np.linalg.norm(highest - crown) == pytest.approx(2 * r * VOX * np.sin(t / 2), abs=1.5 * VOX)
     res = scoop_skeleton(occ, GRID, ScoopParams(block=block))
     g = res.graph
-    seed = GRID.index_to_world(np.array(res.seed))
+    assert res.seed[2] == occ.nonzero()[2].max()  # scooping starts at the highest voxel
     assert np.count_nonzero(g.parent == 0) == 1  # the root is the head's end node
-    assert np.linalg.norm(seed - crown) == pytest.approx(2 * r * VOX * np.sin(t / 2), abs=1.5 * VOX)
-    # within three voxels of the crown: the root is the centroid of a one-voxel cap just inside the
-    # ball, around its point farthest from the anchor; the anchor lies in the torso, below the neck's
-    # line, which turns that point up to about 20 degrees from the crown at 90 degrees of tilt
+    # the root is within three voxels of the crown: the crown is measured from the neck's point
+    # 0.16 m down the branch, which at 90 degrees lies below the neck's line, in the torso
     assert np.linalg.norm(g.positions[0] - crown) <= 3 * VOX
+    if tilt == 0.0:  # upright: the crown is the highest voxel
+        assert np.linalg.norm(g.positions[0] - highest) <= VOX
+    # the graph runs from the crown down the head and neck without running back across the head: the
+    # path to the shoulders' branch node is no longer than the body's centre line, crown -> head
+    # centre -> neck -> shoulders (35 voxels; 35.4 for the upright head, whose graph follows it)
+    branch = g.branch_nodes()
+    fork = branch[np.argmin(np.linalg.norm(g.positions[branch] - GRID.index_to_world(shoulders), axis=1))]
+    path = g.path_length(0, int(fork))
+    assert np.linalg.norm(g.positions[0] - g.positions[fork]) <= path <= 1.1 * (r + 20 + 8) * VOX
     # the head's end node is the root: pruning keeps it where it is
     np.testing.assert_allclose(prune_graph(g).positions[0], g.positions[0])
-    # the highest voxel stays the root's position with the rule switched off
-    off = scoop_skeleton(occ, GRID, ScoopParams(block=block, root_tip_radius=0.0)).graph
-    np.testing.assert_allclose(off.positions[0], seed)
+    # with the crown switched off the root is the seed, the highest voxel (the paper's)
+    off = scoop_skeleton(occ, GRID, ScoopParams(block=block, crown_radius=0.0))
+    np.testing.assert_allclose(off.graph.positions[0], GRID.index_to_world(np.array(off.seed)))
 
 
 @pytest.mark.parametrize("pose,yaw", [("t", 45.0), ("walk", 0.0), ("walk", 60.0)])
@@ -285,6 +294,9 @@ def test_bad_inputs_raise_the_packages_errors():
         ScoopParams(step_factor=-1.0)
     with pytest.raises(InputError, match="min_component_voxels"):
         ScoopParams(min_component_voxels=0)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="crown_radius"):
+            ScoopParams(crown_radius=bad)
 
 
 def test_accepts_jax_arrays():
@@ -384,8 +396,9 @@ def test_invariants_on_random_blobs(seed, block, density):
     assert _is_tree(g) and np.all(g.parent[1:] < np.arange(1, g.n_nodes))
     assert np.all(np.isfinite(g.positions)) and np.all(g.radius >= 0)
     seed_world = GRID.index_to_world(np.array(res.seed))
-    if np.count_nonzero(g.parent == 0) == 1:  # an end: at its branch's tip, near the seed
-        assert np.linalg.norm(g.positions[0] - seed_world) <= ScoopParams().root_tip_radius
+    assert res.seed[2] == occ.nonzero()[2].max()
+    if np.count_nonzero(g.parent == 0) == 1:  # an end: at the crown, within about crown_radius of the seed
+        assert np.linalg.norm(g.positions[0] - seed_world) <= ScoopParams().crown_radius + VOX
     else:
         np.testing.assert_allclose(g.positions[0], seed_world)
     p = prune_graph(g)
