@@ -545,12 +545,15 @@ def _crown(cl_parent, pos, count, block_node, vb, xyz, reach):
     v = v[np.sum((v - seed) ** 2, axis=1) <= reach * reach]
     d = np.linalg.norm(v - anchor, axis=1)
     toward = v[d >= d.max() - 1.0].mean(axis=0) - anchor
+    length = float(np.linalg.norm(toward))
+    if length == 0.0:  # a blob no larger than a voxel around the anchor: no direction to go
+        return seed, []
     merged = []
     for k in way[1:-1]:
         if len(children[k]) != 1:
             break
         merged.append(k)
-    return anchor + d.max() * toward / np.linalg.norm(toward), merged
+    return anchor + d.max() * toward / length, merged
 
 
 def _walk(fparent, fdepth, fcount, fthick, min_voxels):
