@@ -540,11 +540,17 @@ def _crown(cl_parent, pos, count, block_node, vb, xyz, reach):
         anchor = pos[k]
     on_way = np.zeros(n + 2, bool)  # block_node -2 and -1 index the two extra slots: never on the way
     on_way[way] = True
-    pick = np.flatnonzero(np.take(on_way, block_node)[vb])
-    v = np.stack([c[pick] for c in xyz], axis=1).astype(np.float64)
-    v = v[np.sum((v - seed) ** 2, axis=1) <= reach * reach]
-    d = np.linalg.norm(v - anchor, axis=1)
-    toward = v[d >= d.max() - 1.0].mean(axis=0) - anchor
+    x, y, z = xyz
+    pick = np.flatnonzero(z >= seed[2] - reach)  # a cheap first cut: the voxels near the seed's height
+    pick = pick[np.take(np.take(on_way, block_node), np.take(vb, pick))]
+    # per axis, relative to the anchor (1-D arrays: NumPy's fastest layout here)
+    v = [c[pick] - a for c, a in zip(xyz, anchor)]
+    from_seed = sum((c - (s - a)) ** 2 for c, s, a in zip(v, seed, anchor))
+    near = from_seed <= reach * reach
+    v = [c[near] for c in v]
+    d = np.sqrt(sum(c * c for c in v))
+    cap = d >= d.max() - 1.0
+    toward = np.array([c[cap].mean() for c in v])
     length = float(np.linalg.norm(toward))
     if length == 0.0:  # a blob no larger than a voxel around the anchor: no direction to go
         return seed, []
