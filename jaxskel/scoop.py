@@ -402,14 +402,15 @@ def scoop_skeleton(
     alpha = np.ones(n_nodes)
     alpha[1:] = 0.5 ** np.minimum(ratio, 1.0 / ratio)
     pos = _place(cl_parent, alpha.tolist(), ccen.tolist(), (float(seed[0]), float(seed[1]), float(seed[2])))
-    is_end = np.bincount(cl_parent_arr[1:], minlength=n_nodes) == 0
+    n_children = np.bincount(cl_parent_arr[1:], minlength=n_nodes)
+    is_end = n_children == 0
     is_end[0] = False
     ends = np.flatnonzero(is_end)
     if ends.size:
         pos[ends] = _tips(ends, cl_parent_arr, pos, cluster_of, fb, bsum, bcount, b)
     block_node = np.full(n_blocks, -2, np.int64)  # -2: discarded component, -1: dropped
     block_node[reached_b] = cluster_of[fbr]
-    if params.crown_radius > 0 and n_nodes > 2 and np.count_nonzero(cl_parent_arr == 0) == 1:
+    if params.crown_radius > 0 and n_nodes > 2 and n_children[0] == 1:
         pos[0], merged = _crown(cl_parent_arr, pos, ccount, block_node, vb, (x, y, z), params.crown_radius / grid.voxel_size)
         if merged:  # the head's chain between the crown and the neck joins the root (step 6)
             keep = np.ones(n_nodes, bool)
