@@ -258,11 +258,11 @@ def _check_tree(parent: np.ndarray) -> None:
 
 # ---------------------------------------------------------------------------------------- pruning
 # Defaults of prune_graph; see its docstring for what each does.
-PRUNE_FACTOR = 1.5
+PRUNE_FACTOR = 2.5
 PRUNE_MIN_LENGTH = 0.06  # metres, 4 voxels of 15 mm
 PRUNE_MIN_END_NODES = 5  # the template's end nodes: head, two hands, two feet
 PRUNE_RISE_WEIGHT = 0.5
-PRUNE_UPPER_BODY = 0.5
+PRUNE_UPPER_BODY = 0.65
 
 
 def prune_graph(
@@ -302,18 +302,24 @@ def prune_graph(
       (head, hands, feet); pass 0 to prune purely by length.
 
     The default factor: on a limb of cross-section radius R the scoop radius of a node is about
-    1.5 R, so the threshold is about 2.2 R measured from the junction node on the axis, i.e. a branch
-    reaching less than about 1.2 R (a limb's diameter, roughly) out of the surface is pruned.
+    1.5 R, so the threshold is about 3.75 R from the junction node on the axis: a branch reaching
+    less than about 2.7 R out of the surface is short (a twin prong at a hand, 10-15 cm). On the
+    chest blob of tucked arms (scoop radius about 0.29 m) it is about 0.7 m, so every arm branch
+    there is short and the rank, not the threshold, decides which go; the legs (about 1 m from a
+    hip junction of radius 0.2-0.25 m) are never short. The default gate ``upper_body`` = 0.65
+    lies above the hips (about 0.53 of the height) and below the shoulders (about 0.82): a hand
+    hanging by the thigh, whose branch leaves the body at the hip, is ranked by its length and not
+    pruned for hanging below its junction.
 
     Args:
         graph: the graph to prune (unchanged).
-        prune_factor: threshold as a multiple of the junction's radius (default 1.5).
+        prune_factor: threshold as a multiple of the junction's radius (default 2.5).
         min_length: the smallest threshold, metres (default 0.06, four 15 mm voxels).
         min_end_nodes: pruning never leaves fewer end nodes than this (default 5).
         rise_weight: weight of a branch's rise above its junction in the removal order (default
             0.5; 0: shortest first).
         upper_body: junctions higher than this fraction of the root's height above the lowest node
-            rank their branches by rise as well (default 0.5).
+            rank their branches by rise as well (default 0.65).
 
     Returns:
         A new ``SkeletalGraph``: the remaining nodes renumbered in their old order (``parent[i] < i``

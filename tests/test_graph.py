@@ -209,8 +209,8 @@ def _tucked_arm_body():
     """Head (root, at the origin) down to a chest junction; on it an elbow stub hanging down 0.30 m,
     a hand rising 0.24 m and a long arm; the spine to the hips, two legs, and at the end of one leg
     an ankle junction with the foot pointing down 0.12 m and a stub beside the ankle 0.09 m. Every
-    node's radius is 0.25 m, so every branch under 0.375 m is short. Returns the graph and the
-    end nodes by name."""
+    node's radius is 0.25 m, so with the default factor every branch under 0.625 m is short (the
+    long arm, 0.60 m, too; it ranks last). Returns the graph and the end nodes by name."""
     chains = [
         (0, (0, 0, -1), 17),  # head to the chest junction, node 17 (z = -0.51)
         (17, (1, 0, -1), 10),  # elbow stub, end 27
