@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from jaxskel.errors import InputError, describe_array
 
@@ -263,6 +265,55 @@ PRUNE_MIN_LENGTH = 0.06  # metres, 4 voxels of 15 mm
 PRUNE_MIN_END_NODES = 5  # the template's end nodes: head, two hands, two feet
 PRUNE_RISE_WEIGHT = 0.5
 PRUNE_UPPER_BODY = 0.65
+PRUNE_CUT_WEIGHT = 0.1  # metres off the rank of an end at a cut loop
+PRUNE_CUT_GAP = 0.4  # metres along the graph between the two sides of a cut
+
+# The 26 neighbour offsets of a voxel.
+_NEIGHBOURS_26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
+
+
+def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
+    """For each node of ``ends``: the longest path along the graph (metres) from it to a node whose
+    voxels touch its own (26-neighbours). Scooping cuts each loop of the hull (a hand on the hip, a
+    forearm against the face) where its two fronts meet, and the nodes on the two sides of the cut
+    touch in the voxels but lie far apart along the tree; at a limb's own tip the touching nodes
+    are its neighbours along the branch. Zeros when the graph has no voxels (e.g. ``from_padded``)."""
+    ends = np.asarray(ends, dtype=np.int64)
+    gaps = np.zeros(ends.size)
+    nov = graph.node_of_voxel
+    if ends.size == 0 or graph.voxels.shape[0] == 0:
+        return gaps
+    # Linear indices into the voxels' bounding box, one voxel of margin (column by column: a
+    # reduction over the short axis of the (V, 3) array costs ten times more).
+    columns = [graph.voxels[:, i] for i in range(3)]
+    lows = [int(c.min()) - 1 for c in columns]
+    dims = [int(c.max()) - low + 2 for c, low in zip(columns, lows)]
+    strides = (dims[1] * dims[2], dims[2], 1)
+    linear = sum((c - low) * stride for c, low, stride in zip(columns, lows, strides))
+    owner = np.full(dims[0] * dims[1] * dims[2], -1, np.int64)
+    owner[linear] = nov
+    slot = np.full(graph.n_nodes + 1, -1, np.int64)  # last entry: no node (-1)
+    slot[ends] = np.arange(ends.size)
+    at_end = np.flatnonzero(slot[nov] >= 0)
+    if at_end.size == 0:
+        return gaps
+    other = owner[linear[at_end][:, None] + _NEIGHBOURS_26 @ np.array(strides)]
+    mine = np.broadcast_to(nov[at_end][:, None], other.shape)
+    elsewhere = (other >= 0) & (other != mine)  # a voxel of another node (not empty, not dropped)
+    if not elsewhere.any():
+        return gaps
+    n = graph.n_nodes
+    touch = np.zeros(ends.size * n, bool)
+    touch[slot[mine[elsewhere]] * n + other[elsewhere]] = True
+    # The tree as a sparse matrix, one row per child (its parent link); a zero-length edge would
+    # read as no edge, hence the 1e-12.
+    has_parent = graph.parent >= 0
+    child = np.flatnonzero(has_parent)
+    step = np.linalg.norm(graph.positions[child] - graph.positions[graph.parent[child]], axis=1) + 1e-12
+    tree = csr_matrix((step, graph.parent[child], np.concatenate([[0], np.cumsum(has_parent)])), shape=(n, n))
+    along = dijkstra(tree, directed=False, indices=ends)
+    touch = touch.reshape(ends.size, n)
+    return np.where(touch, along, 0.0).max(axis=1)
 
 
 def prune_graph(
@@ -272,6 +323,8 @@ def prune_graph(
     min_end_nodes: int = PRUNE_MIN_END_NODES,
     rise_weight: float = PRUNE_RISE_WEIGHT,
     upper_body: float = PRUNE_UPPER_BODY,
+    cut_weight: float = PRUNE_CUT_WEIGHT,
+    cut_gap: float = PRUNE_CUT_GAP,
 ) -> SkeletalGraph:
     """Remove short end branches, one at a time, until none is left (paper §3.1, "a pruning step is
     used to remove very short branches").
@@ -293,7 +346,13 @@ def prune_graph(
     the elbows are a little longer; but the elbows hang down from the blob and the hands, held up
     to the face or chest, rise from it. ``rise_weight=0`` ranks by length alone (the paper's
     "remove very short branches"). Below the hips the rank is the length: where a foot splits at
-    the ankle, the real foot is the branch that points down. Rules:
+    the ankle, the real foot is the branch that points down. Last, ``cut_weight`` metres come off
+    the rank of an end node at a cut loop: one whose voxels touch those of a node more than
+    ``cut_gap`` metres away along the graph (:func:`cut_gaps`). Why: an arm whose hand rests on the
+    hip or whose forearm lies against the chest forms a loop in the hull, and scooping cuts it where
+    its two fronts meet, often at the elbow, leaving a stub there that imitates a hand. (A hand held
+    to the face is a cut end too; measured, the rule gains more frames than it loses.) A graph
+    without voxels (``from_padded``) is ranked without it. Rules:
 
     - a branch that reaches the root without meeting a junction (the root's branch, e.g. the head
       down to the shoulders, or the whole of a chain) is never pruned;
@@ -320,6 +379,9 @@ def prune_graph(
             0.5; 0: shortest first).
         upper_body: junctions higher than this fraction of the root's height above the lowest node
             rank their branches by rise as well (default 0.65).
+        cut_weight: metres taken off the rank of an end node at a cut loop (default 0.1; 0: off).
+        cut_gap: an end is at a cut loop when its voxels touch a node more than this far along the
+            graph (default 0.4 m).
 
     Returns:
         A new ``SkeletalGraph``: the remaining nodes renumbered in their old order (``parent[i] < i``
@@ -335,6 +397,10 @@ def prune_graph(
         raise InputError(f"prune_graph: rise_weight must be a finite number >= 0, got {rise_weight!r}")
     if not (np.isfinite(upper_body) and 0 <= upper_body <= 1):
         raise InputError(f"prune_graph: upper_body must be a fraction in [0, 1], got {upper_body!r}")
+    if not (np.isfinite(cut_weight) and cut_weight >= 0):
+        raise InputError(f"prune_graph: cut_weight must be a finite number of metres >= 0, got {cut_weight!r}")
+    if not (np.isfinite(cut_gap) and cut_gap >= 0):
+        raise InputError(f"prune_graph: cut_gap must be a finite number of metres >= 0, got {cut_gap!r}")
     n = graph.n_nodes
     if n <= 2:
         return graph
@@ -351,6 +417,10 @@ def prune_graph(
     owner = list(range(n))  # removed node -> the junction its branch hung from
     ends = {i for i in range(1, n) if degree[i] == 1}
     n_ends = len(ends) + (degree[0] <= 1)
+    at_cut = dict.fromkeys(ends, 0.0)
+    if cut_weight > 0 and n_ends > min_end_nodes:
+        listed = sorted(ends)
+        at_cut.update(zip(listed, np.where(cut_gaps(graph, listed) > cut_gap, cut_weight, 0.0).tolist()))
 
     while n_ends > min_end_nodes:
         best = None
@@ -365,6 +435,7 @@ def prune_graph(
                 continue
             if length < max(min_length, prune_factor * radius[j]):
                 rank = length + rise_weight * (height[e] - height[j]) if height[j] > upper_from else length
+                rank -= at_cut[e]
                 if best is None or rank < best[0]:
                     best = (rank, e, j)
         if best is None:

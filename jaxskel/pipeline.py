@@ -38,8 +38,8 @@ from jaxskel import carve, fit, match, scoop
 from jaxskel.camera import Rig
 from jaxskel.config import build
 from jaxskel.errors import InputError
-from jaxskel.graph import (DEFAULT_MAX_NODES, PRUNE_FACTOR, PRUNE_MIN_END_NODES, PRUNE_MIN_LENGTH, PRUNE_RISE_WEIGHT,
-                           PRUNE_UPPER_BODY, PaddedGraph, SkeletalGraph, prune_graph)
+from jaxskel.graph import (DEFAULT_MAX_NODES, PRUNE_CUT_GAP, PRUNE_CUT_WEIGHT, PRUNE_FACTOR, PRUNE_MIN_END_NODES,
+                           PRUNE_MIN_LENGTH, PRUNE_RISE_WEIGHT, PRUNE_UPPER_BODY, PaddedGraph, SkeletalGraph, prune_graph)
 from jaxskel.grid import PAPER_SHAPE, PAPER_VOXEL_SIZE, GridSpec
 from jaxskel.skeleton import LABELLED_JOINTS, Template
 
@@ -59,6 +59,8 @@ class PruneParams:
     min_end_nodes: int = PRUNE_MIN_END_NODES
     rise_weight: float = PRUNE_RISE_WEIGHT
     upper_body: float = PRUNE_UPPER_BODY
+    cut_weight: float = PRUNE_CUT_WEIGHT
+    cut_gap: float = PRUNE_CUT_GAP
 
 
 # Pruned graphs of whole bodies have ~45 nodes (134 Table 1 frames: median 46, at most 61), so

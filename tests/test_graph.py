@@ -10,7 +10,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from jaxskel.errors import InputError
-from jaxskel.graph import PaddedGraph, SkeletalGraph, prune_graph
+from jaxskel.graph import PaddedGraph, SkeletalGraph, cut_gaps, prune_graph
 
 # Path lengths are sums of a few float64 norms: agreement to this is exact up to rounding.
 PATH_TOL = 1e-9
@@ -247,6 +247,41 @@ def test_prune_removes_a_hanging_stub_on_the_upper_body_before_a_rising_one():
     assert _kept(prune_graph(g, upper_body=0.0), g, ends) == {"hand", "arm", "leg", "ankle_stub"}
 
 
+def _stub_at_a_cut():
+    """Root chain down 0.3 m to a junction (node 10), two side branches there of 0.12 m (+x, end 14)
+    and 0.09 m (-x, end 17), and a long branch down 0.9 m (end 47). Each node owns one voxel, all
+    apart (none touches another), except that node 40, 0.69 m down the long branch, owns a second
+    voxel beside end 14's: the two sides of a cut loop. Returns the graph and the node numbers of
+    the ends."""
+    g = _graph_from_chains([(0, (0, 0, -1), 10), (10, (1, 0, 0), 4), (10, (-1, 0, 0), 3), (10, (0, 0, -1), 30)])
+    voxels = [(3 * i, 0, 0) for i in range(g.n_nodes)] + [(3 * 14 + 1, 0, 0)]
+    owner = list(range(g.n_nodes)) + [40]
+    g = SkeletalGraph(g.positions, g.parent, np.full(g.n_nodes, 0.05), np.array(voxels), np.array(owner))
+    return g, {"cut": 14, "short": 17, "long": 47}
+
+
+def test_cut_gaps_measure_the_path_to_the_farthest_touching_node():
+    g, ends = _stub_at_a_cut()
+    gaps = cut_gaps(g, [ends["cut"], ends["short"], ends["long"]])
+    # end 14 touches node 40, 0.12 + 23 x 0.03 m along the tree; ends 17 and 47 touch no other node
+    np.testing.assert_allclose(gaps, [0.12 + 23 * 0.03, 0.0, 0.0], atol=PATH_TOL)
+    # without voxels (e.g. after the padded round trip) there is nothing to measure
+    bare = SkeletalGraph(g.positions, g.parent, g.radius)
+    np.testing.assert_array_equal(cut_gaps(bare, [ends["cut"]]), [0.0])
+
+
+def test_prune_removes_an_end_at_a_cut_loop_first():
+    g, ends = _stub_at_a_cut()
+    # both side branches are short (under 2.5 x 0.05 m); the root, the two side ends and the long
+    # end make four end nodes, and pruning to three removes one side branch. By length (ranks
+    # 0.12 and 0.09, the junction on the upper body but the branches level) the shorter goes.
+    assert _kept(prune_graph(g, min_end_nodes=3, cut_weight=0.0), g, ends) == {"cut", "long"}
+    # the cut end's rank drops by 0.1 m to 0.02: it goes first
+    assert _kept(prune_graph(g, min_end_nodes=3), g, ends) == {"short", "long"}
+    # a gap of 0.81 m is not a cut when the gap must exceed 0.9 m
+    assert _kept(prune_graph(g, min_end_nodes=3, cut_gap=0.9), g, ends) == {"cut", "long"}
+
+
 def test_prune_gives_voxels_of_removed_nodes_to_the_junction():
     g = _graph_from_chains([(0, (0, 0, -1), 10), (5, (1, 0, 0), 2)])
     voxels = np.arange(13 * 3).reshape(13, 3)
@@ -261,6 +296,7 @@ def test_prune_gives_voxels_of_removed_nodes_to_the_junction():
 def test_prune_rejects_bad_parameters():
     g = _graph_from_chains([(0, (0, 0, -1), 3)])
     for kwargs in ({"prune_factor": -1.0}, {"min_length": float("nan")}, {"min_end_nodes": -1},
-                   {"rise_weight": -0.1}, {"rise_weight": float("inf")}, {"upper_body": 1.5}):
+                   {"rise_weight": -0.1}, {"rise_weight": float("inf")}, {"upper_body": 1.5},
+                   {"cut_weight": -0.1}, {"cut_gap": float("nan")}):
         with pytest.raises(InputError):
             prune_graph(g, **kwargs)

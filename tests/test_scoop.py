@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from skimage.measure import euler_number
 
 from jaxskel.errors import InputError
-from jaxskel.graph import prune_graph
+from jaxskel.graph import PRUNE_CUT_GAP, cut_gaps, prune_graph
 from jaxskel.grid import GridSpec
 from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, scoop_skeleton
 
@@ -239,6 +239,42 @@ def test_ring_attached_to_a_cylinder_gives_a_tree():
         g = scoop_skeleton(occ, GRID, ScoopParams(block=block)).graph
         assert _is_tree(g)
         assert np.all(g.parent[1:] < np.arange(1, g.n_nodes))
+
+
+@pytest.mark.parametrize("block", BLOCKS)
+def test_cut_gaps_are_long_only_at_the_two_sides_of_a_cut_loop(block):
+    # A ring standing in the xz plane, seeded at its top: the two fronts run down either side and
+    # meet at the bottom, where scooping cuts the loop. The two ends there touch in the voxels and
+    # lie the ring's centre-line circumference apart along the tree, less the scoops short of the
+    # cut at each side and the shortcut past the top (within 0.1 m).
+    i, j, k = _index_grid()
+    ring = (np.sqrt((i - 48.0) ** 2 + (k - 45.0) ** 2) - 14) ** 2 + (j - 48.0) ** 2 <= 3.0**2
+    circumference = 2 * np.pi * 14 * VOX
+    g = scoop_skeleton(ring, GRID, ScoopParams(block=block)).graph
+    bottom = [e for e in g.end_nodes() if e != 0]
+    assert len(bottom) == 2 and np.all(g.positions[bottom, 2] < GRID.origin[2] + 50 * VOX)
+    gaps = cut_gaps(g, bottom)
+    assert np.all(gaps > circumference - 0.1) and np.all(gaps <= circumference)
+    # The bottom of a straight cylinder is a limb's own tip: only its neighbours along the branch
+    # touch it (one scoop, under 0.15 m here).
+    occ, _ = _cylinder(radius=5, k0=10, k1=70)
+    g = scoop_skeleton(occ, GRID, ScoopParams(block=block)).graph
+    tip = [e for e in g.end_nodes() if e != 0]
+    assert len(tip) == 1 and cut_gaps(g, tip)[0] < 0.15
+
+
+def test_on_a_hand_on_hip_body_only_the_cut_stub_is_a_cut_end():
+    occ, landmarks = bench.synthetic_body("loop", GRID)
+    g = scoop_skeleton(occ, GRID).graph
+    ends = g.end_nodes()
+    gaps = cut_gaps(g, ends)
+    near_tip = _nearest(g.positions[ends], list(landmarks.values()))  # per landmark: its nearest end
+    tips = [ends[np.argmin(np.linalg.norm(g.positions[ends] - p, axis=1))] for p in landmarks.values()]
+    assert np.all(near_tip <= BODY_TIP_TOL)
+    others = [e for e in ends if e not in tips]
+    assert len(others) == 1  # the stub where the loop through the hand on the hip was cut
+    assert gaps[list(ends).index(others[0])] > PRUNE_CUT_GAP
+    assert all(gaps[list(ends).index(t)] < PRUNE_CUT_GAP for t in tips)
 
 
 # ---------------------------------------------------------------------------------- degenerate inputs
