@@ -148,11 +148,12 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
         truth = skeleton.cmu_joints(positions, names)
         for f in np.linspace(0, len(positions) - 1, n_per_sequence + 2)[1:-1].astype(int):
             occupancy, grid = bench_scoop.carved_frame(positions[f], names)
-            graph = prune_graph(scoop_skeleton(occupancy, grid, options.scoop).graph, **vars(options.prune))
+            scooped = scoop_skeleton(occupancy, grid, options.scoop)
+            graph = prune_graph(scooped.graph, **vars(options.prune))
             if graph.n_nodes > options.max_nodes:
                 continue
             padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
-            labels = match.label_graph(padded, descriptors, options.match)
+            labels = match.label_graph(padded, descriptors, options.match, root_fill=scooped.root_fill)
             if labels.status != "ok":
                 continue
             labelled, mask, init = pipeline.fit_inputs(padded, labels, template)

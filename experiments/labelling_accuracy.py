@@ -152,7 +152,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                 continue
             for name, (opts, _) in methods.items():
                 t0 = time.perf_counter()
-                labels = match.label_graph(padded, descriptors[name], opts)
+                labels = match.label_graph(padded, descriptors[name], opts, root_fill=staged.scooped.root_fill)
                 match_ms[name].append(1000 * (time.perf_counter() - t0))
                 score = score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth)
                 status = carve_status if carve_status != "ok" else labels.status

@@ -807,14 +807,20 @@ def assign_end_nodes(
     return assign, rejected
 
 
-def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None) -> int:
+def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None, root_is_head: bool = True) -> int:
     """Which head hypothesis to keep from the summed match costs ``totals`` (hypothesis 0 = the root).
 
     The root stays the head unless another hypothesis costs less than ``switch_ratio`` times the
     root's (then the cheapest such one wins); ``switch_ratio`` None (or 1) keeps the cheapest outright.
-    NaN totals (hypotheses that do not exist) never win.
+    ``root_is_head`` False (the root is known to be no head): the cheapest other hypothesis wins, and
+    the root only when there is no other. NaN totals (hypotheses that do not exist) never win.
     """
     totals = np.asarray(totals, dtype=np.float64)
+    if not root_is_head:
+        others = totals[1:]
+        if others.size and np.any(np.isfinite(others)):
+            return 1 + int(np.nanargmin(np.where(np.isfinite(others), others, np.nan)))
+        return 0
     best = 0
     ratio = 1.0 if switch_ratio is None else float(switch_ratio)
     for k in range(1, totals.shape[0]):
@@ -1110,7 +1116,14 @@ class MatchOptions:
     hypothesis cost 0.37-0.49 times the root's (one frame 0.79); where the root was the head the
     cheapest other hypothesis cost at least 0.73 times the root's (mostly over 0.86); the
     stretch of cost in between is chosen. Without the switch (``head_candidates=1``: the paper's
-    assumption that the root is the head) those 23 frames are all lost. ``head_is_root`` (True): the
+    assumption that the root is the head) those 23 frames are all lost. ``min_head_fill`` (0.15):
+    when the pipeline measures the hull around the root (``label_graph``'s ``root_fill``, from
+    :attr:`jaxskel.scoop.ScoopResult.root_fill`) and it fills less than this share of the 10 cm
+    ball there, the root is no head and the cheapest other hypothesis wins whatever the switch
+    ratio. Measured on the pipeline's graphs of every 20th Table 1 frame: where the root was the
+    head (894 frames) it filled 28-34 % of the ball (a crown fills 5/16 of a ball of the head's
+    radius), where it was a raised hand (80 frames) 3.5-7 %; 9 of those 80 kept the hand as the
+    head under the switch ratio alone. None: off. ``head_is_root`` (True): the
     reference is the head
     and the Hungarian assigns the other end nodes to the four limbs; False lets eq. 4's assignment
     pick the head among all end nodes too (the paper's letter, with the root as the reference).
@@ -1145,6 +1158,7 @@ class MatchOptions:
     gamma: float | None = None
     head_candidates: int = 3
     head_switch_ratio: float | None = 0.6
+    min_head_fill: float | None = 0.15
     head_is_root: bool = True
     reject_ratio: float | None = 0.6
     reject_depth: float | None = 0.5
@@ -1169,6 +1183,10 @@ class MatchOptions:
             value = getattr(self, name)
             if value is not None and not (value > 0):
                 raise InputError(f"{name}: expected a positive number or None, got {value!r}")
+        if self.min_head_fill is not None and not (isinstance(self.min_head_fill, (int, float))
+                                                   and not isinstance(self.min_head_fill, bool)
+                                                   and 0 <= self.min_head_fill <= 1):
+            raise InputError(f"min_head_fill: expected a share in [0, 1] or None, got {self.min_head_fill!r}")
         if self.arm_axis not in ARM_AXES:
             raise InputError(f"arm_axis: expected one of {ARM_AXES}, got {self.arm_axis!r}")
         if self.arm_anchor not in ARM_ANCHORS:
@@ -1179,8 +1197,8 @@ class MatchOptions:
 #: every label including the head, raw lengths, no rejection, eq. 5 over all five end joints. Use it with
 #: ``template_descriptors(template, paths="bones")``. (Left/right, which the paper leaves to a
 #: post-processing step, stays on.)
-PAPER_OPTIONS = MatchOptions(head_candidates=1, head_is_root=False, reject_ratio=None, reject_depth=None,
-                             normalize_scale=False, interior_hands=True)
+PAPER_OPTIONS = MatchOptions(head_candidates=1, min_head_fill=None, head_is_root=False, reject_ratio=None,
+                             reject_depth=None, normalize_scale=False, interior_hands=True)
 
 
 #: Statuses of :class:`Labels`, most severe first.
@@ -1244,12 +1262,16 @@ def label_graph(
     graph: PaddedGraph,
     template: TemplateDescriptors | Template,
     options: MatchOptions = MatchOptions(),
+    root_fill: float | None = None,
 ) -> Labels:
     """Label head, hands, feet, neck and pelvis of a skeletal graph (paper §3.2-3.3).
 
     ``graph``: the padded skeletal graph (node 0 = the top of the head). ``template``: the subject's
     :class:`TemplateDescriptors` (or a Template, converted on each call: precompute it for speed).
-    ``options``: :class:`MatchOptions`. Never raises for a bad graph in a batch: see ``Labels.status``.
+    ``options``: :class:`MatchOptions`. ``root_fill``: the share of the ball around the root that
+    the hull fills (:attr:`jaxskel.scoop.ScoopResult.root_fill`; None or NaN: unknown); below
+    ``options.min_head_fill`` the root is taken for no head. Never raises for a bad graph in a
+    batch: see ``Labels.status``.
     """
     _check_graph(graph)
     if isinstance(template, Template):
@@ -1296,7 +1318,9 @@ def label_graph(
     for k in range(min(n_hyp, count)):
         assign_k, totals[k] = _hungarian(costs_all[k], count, k if options.head_is_root else None)
         assigns.append(assign_k)
-    best = choose_head(totals, options.head_switch_ratio) if assigns else 0
+    root_is_head = (root_fill is None or options.min_head_fill is None or not np.isfinite(root_fill)
+                    or root_fill >= options.min_head_fill)
+    best = choose_head(totals, options.head_switch_ratio, root_is_head) if assigns else 0
     costs_h, scale_h = costs_all[best], float(scales[best])
     if options.normalize_scale and assigns and best == 0:  # assign again with the template resized
         costs_h, null_h = costs_root, null_root

@@ -294,7 +294,7 @@ class PoseEstimator:
         scoop_status = staged.scooped.status
         if graph is None or padded is None:
             return done(status, graph=graph, scoop_status=scoop_status)
-        labels = match.label_graph(padded, self.descriptors, opts.match)
+        labels = match.label_graph(padded, self.descriptors, opts.match, root_fill=staged.scooped.root_fill)
         t_match = time.perf_counter()
         times["match"] = 1000 * (t_match - t_scoop)
         if labels.status == "invalid_graph" or not (labels.nodes >= 0).any():

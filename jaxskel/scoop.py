@@ -176,12 +176,16 @@ class ScoopParams:
             docstring, step 6). Default 0.16: the crown of a head bent 90 degrees lies about 0.14 m
             from the highest voxel, and the point 0.16 m down the branch is about the neck. 0: the
             root stays at the highest voxel (the paper's seed).
+        head_probe_radius: metres (default 0.10): ``ScoopResult.root_fill`` is the share of the
+            ball of this radius around the root that the hull fills, a head or not a head (see
+            :attr:`jaxskel.match.MatchOptions.min_head_fill`).
     """
 
     block: int = 2
     step_factor: float = 0.6
     min_component_voxels: int = 10
     crown_radius: float = 0.16
+    head_probe_radius: float = 0.10
 
     def __post_init__(self):
         if isinstance(self.block, bool) or self.block not in (1, 2):
@@ -193,6 +197,10 @@ class ScoopParams:
         if not (isinstance(self.crown_radius, (int, float)) and not isinstance(self.crown_radius, bool)
                 and np.isfinite(self.crown_radius) and self.crown_radius >= 0):
             raise InputError(f"ScoopParams.crown_radius: expected a finite number of metres >= 0, got {self.crown_radius!r}")
+        if not (isinstance(self.head_probe_radius, (int, float)) and not isinstance(self.head_probe_radius, bool)
+                and np.isfinite(self.head_probe_radius) and self.head_probe_radius > 0):
+            raise InputError(f"ScoopParams.head_probe_radius: expected a positive finite number of metres, got {self.head_probe_radius!r}")
+        object.__setattr__(self, "head_probe_radius", float(self.head_probe_radius))
         object.__setattr__(self, "block", int(self.block))
         object.__setattr__(self, "crown_radius", float(self.crown_radius))
         object.__setattr__(self, "step_factor", float(self.step_factor))
@@ -213,6 +221,10 @@ class ScoopResult:
             seed, largest first (their number is ``len(discarded_components)``).
         status: ``"ok"`` (one component), ``"disconnected"`` (other components discarded) or
             ``"empty"`` (no occupied voxel).
+        root_fill: the share (0-1) of the ball of ``ScoopParams.head_probe_radius`` around the
+            graph's root that the voxels of the seed's component fill; NaN for an empty grid. A head's crown fills
+            about 5/16 of a ball of the head's radius around it (the lens of two such balls, one
+            centred on the other's surface), a raised fist or forearm much less.
     """
 
     graph: SkeletalGraph
@@ -221,6 +233,7 @@ class ScoopResult:
     n_scooped: int
     discarded_components: tuple[int, ...]
     status: str
+    root_fill: float = float("nan")
 
     @property
     def n_discarded_components(self) -> int:
@@ -446,7 +459,16 @@ def scoop_skeleton(
     positions = np.asarray(grid.origin) + (pos + 0.5) * vs
     graph = SkeletalGraph(positions, cl_parent_arr, np.sqrt(np.maximum(r2, 0.0)) * vs, voxels, node_v)
     return ScoopResult(graph, seed, n_voxels, n_scooped, discarded,
-                       STATUS_DISCONNECTED if n_disc else STATUS_OK)
+                       STATUS_DISCONNECTED if n_disc else STATUS_OK,
+                       _fill_near(voxels, pos[0], params.head_probe_radius / vs))
+
+
+def _fill_near(voxels, centre, radius) -> float:
+    """Share of the ball of ``radius`` around ``centre`` (both in voxels; a voxel's index is its
+    centre) that ``voxels`` (V, 3) fill. Column by column: reductions over the short axis of a
+    (V, 3) array cost ten times more."""
+    d2 = sum((voxels[:, a] - centre[a]) ** 2 for a in range(3))
+    return float(np.count_nonzero(d2 <= radius * radius) / (4.0 / 3.0 * np.pi * radius**3))
 
 
 def _csr(nb: np.ndarray, keep: np.ndarray, n: int) -> csr_matrix:

@@ -608,6 +608,41 @@ def test_labels_posed_body_graphs(seed):
     assert _five(match.label_graph(graph, match.template_descriptors(template))) == {j: truth[j] for j in END_JOINTS}
 
 
+def test_choose_head_skips_a_root_that_is_no_head():
+    from jaxskel import match
+
+    nan = float("nan")
+    # another hypothesis must cost under 0.6 of the root's to win; told that the root is no head,
+    # the cheapest other wins outright, and the root only when no other exists
+    assert match.choose_head(np.array([1.0, 0.9, 0.95]), 0.6) == 0
+    assert match.choose_head(np.array([1.0, 0.5, 0.55]), 0.6) == 1
+    assert match.choose_head(np.array([1.0, 0.9, 0.95]), 0.6, root_is_head=False) == 1
+    assert match.choose_head(np.array([1.0, nan, 2.0]), 0.6, root_is_head=False) == 2
+    assert match.choose_head(np.array([1.0, nan, nan]), 0.6, root_is_head=False) == 0
+    assert match.choose_head(np.array([1.0]), 0.6, root_is_head=False) == 0
+
+
+def test_a_thin_root_hands_the_head_to_another_hypothesis():
+    """On a posed body graph rooted at the head, the root keeps the head unless the root's fill
+    (ScoopResult.root_fill) says it is no head: then the cheapest other hypothesis wins."""
+    from jaxskel import match
+
+    template = adult_template()
+    graph, truth = body_graph(template, np.random.default_rng(7), jitter=0.003)
+    td = match.template_descriptors(template)
+    for fill in (None, float("nan"), 0.31):
+        labels = match.label_graph(graph, td, root_fill=fill)
+        assert labels.hypothesis == 0 and labels.node("Head") == truth["Head"]
+    thin = match.label_graph(graph, td, root_fill=0.05)
+    assert thin.hypothesis == 1 + int(np.nanargmin(thin.head_costs[1:])) and thin.node("Head") != truth["Head"]
+    off = match.label_graph(graph, td, match.MatchOptions(min_head_fill=None), root_fill=0.05)
+    assert off.hypothesis == 0
+    from jaxskel.errors import InputError
+
+    with pytest.raises(InputError, match="min_head_fill"):
+        match.MatchOptions(min_head_fill=1.5)
+
+
 def test_soft_dtw_labels_with_negative_costs():
     """Soft-DTW costs may be negative (the soft minimum lies below every term); they must reach the
     assignment as they are, not as 'no match' (infinite)."""

@@ -263,6 +263,28 @@ def test_cut_gaps_are_long_only_at_the_two_sides_of_a_cut_loop(block):
     assert len(tip) == 1 and cut_gaps(g, tip)[0] < 0.15
 
 
+@pytest.mark.parametrize("block", BLOCKS)
+def test_root_fill_tells_a_crown_from_a_raised_fist(block):
+    params = ScoopParams(block=block)
+    radius = params.head_probe_radius / VOX  # the probe ball, in voxels
+    # A head: a ball of the probe's radius on a neck. The ball around its top voxel holds the lens
+    # of two such balls, one centred on the other's surface: 5/16 of the ball (less the half voxel
+    # between the top voxel's centre and the surface).
+    occ, _ = _cylinder(radius=3, k0=10, k1=90)
+    _capsule(occ, (48, 48, 90 + radius), (48, 48, 90 + radius), radius)
+    head = scoop_skeleton(occ, GRID, params)
+    assert abs(head.root_fill - 5 / 16) < 0.03
+    # A raised fist and forearm: a rod of radius 2 voxels. Within the probe of its top lie its top
+    # 7 layers of 13 voxels each (layers 0-6 voxels down), 91 of the ball's 4/3 pi r^3 = 1241.
+    occ, _ = _cylinder(radius=2, k0=10, k1=90)
+    fist = scoop_skeleton(occ, GRID, params)
+    np.testing.assert_allclose(fist.root_fill, 91 / (4 / 3 * np.pi * radius**3), rtol=1e-12)
+    from jaxskel.match import MatchOptions
+
+    assert fist.root_fill < MatchOptions().min_head_fill < head.root_fill
+    assert np.isnan(scoop_skeleton(np.zeros(GRID.shape, bool), GRID).root_fill)
+
+
 def test_on_a_hand_on_hip_body_only_the_cut_stub_is_a_cut_end():
     occ, landmarks = bench.synthetic_body("loop", GRID)
     g = scoop_skeleton(occ, GRID).graph
@@ -333,6 +355,9 @@ def test_bad_inputs_raise_the_packages_errors():
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(InputError, match="crown_radius"):
             ScoopParams(crown_radius=bad)
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(InputError, match="head_probe_radius"):
+            ScoopParams(head_probe_radius=bad)
 
 
 def test_accepts_jax_arrays():
