@@ -1123,7 +1123,11 @@ class MatchOptions:
     ratio. Measured on the pipeline's graphs of every 20th Table 1 frame: where the root was the
     head (894 frames) it filled 28-34 % of the ball (a crown fills 5/16 of a ball of the head's
     radius), where it was a raised hand (80 frames) 3.5-7 %; 9 of those 80 kept the hand as the
-    head under the switch ratio alone. None: off. ``head_is_root`` (True): the
+    head under the switch ratio alone. A graph with fewer than five end nodes keeps the rule out:
+    one is missing, often the head itself, whose voxels the raised arms' scoops took in. (On every
+    frame of 13_29's jumping jacks, the rule without this exception had 43 more left hands and 19
+    fewer right hands wrong, all in frames with fewer than five end nodes.) None: off.
+    ``head_is_root`` (True): the
     reference is the head
     and the Hungarian assigns the other end nodes to the four limbs; False lets eq. 4's assignment
     pick the head among all end nodes too (the paper's letter, with the root as the reference).
@@ -1318,8 +1322,10 @@ def label_graph(
     for k in range(min(n_hyp, count)):
         assign_k, totals[k] = _hungarian(costs_all[k], count, k if options.head_is_root else None)
         assigns.append(assign_k)
+    # With fewer than five end nodes one is missing, often the head itself (raised arms pressed
+    # against it): then the root keeps the head, so that the other end nodes keep their limbs.
     root_is_head = (root_fill is None or options.min_head_fill is None or not np.isfinite(root_fill)
-                    or root_fill >= options.min_head_fill)
+                    or root_fill >= options.min_head_fill or count < len(END_JOINTS))
     best = choose_head(totals, options.head_switch_ratio, root_is_head) if assigns else 0
     costs_h, scale_h = costs_all[best], float(scales[best])
     if options.normalize_scale and assigns and best == 0:  # assign again with the template resized
