@@ -1127,10 +1127,9 @@ class MatchOptions:
     one is missing, often the head itself, whose voxels the raised arms' scoops took in. (On every
     frame of 13_29's jumping jacks, the rule without this exception had 43 more left hands and 19
     fewer right hands wrong, all in frames with fewer than five end nodes.) None: off.
-    ``head_is_root`` (True): the
-    reference is the head
-    and the Hungarian assigns the other end nodes to the four limbs; False lets eq. 4's assignment
-    pick the head among all end nodes too (the paper's letter, with the root as the reference).
+    ``head_is_root`` (True): the reference is the head and the Hungarian assigns the other end
+    nodes to the four limbs; False lets eq. 4's assignment pick the head among all end nodes too
+    (the paper's letter, with the root as the reference).
 
     ``reject_ratio`` (0.6): a match costing more than this fraction of the template row's cost
     against zeros is rejected; ``reject_depth`` (0.5): so is a hand or foot whose distance to the
