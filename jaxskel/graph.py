@@ -19,6 +19,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from jaxskel.errors import InputError, describe_array
+from jaxskel.grid import NEIGHBOURS_26
 
 
 class PaddedGraph(NamedTuple):
@@ -268,9 +269,6 @@ PRUNE_UPPER_BODY = 0.65
 PRUNE_CUT_WEIGHT = 0.1  # metres off the rank of an end at a cut loop
 PRUNE_CUT_GAP = 0.4  # metres along the graph between the two sides of a cut
 
-# The 26 neighbour offsets of a voxel.
-_NEIGHBOURS_26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
-
 
 def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
     """For each node of ``ends``: the longest path along the graph (metres) from it to a node whose
@@ -297,7 +295,7 @@ def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
     at_end = np.flatnonzero(slot[nov] >= 0)
     if at_end.size == 0:
         return gaps
-    other = owner[linear[at_end][:, None] + _NEIGHBOURS_26 @ np.array(strides)]
+    other = owner[linear[at_end][:, None] + NEIGHBOURS_26 @ np.array(strides)]
     mine = np.broadcast_to(nov[at_end][:, None], other.shape)
     elsewhere = (other >= 0) & (other != mine)  # a voxel of another node (not empty, not dropped)
     if not elsewhere.any():
@@ -305,12 +303,10 @@ def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
     n = graph.n_nodes
     touch = np.zeros(ends.size * n, bool)
     touch[slot[mine[elsewhere]] * n + other[elsewhere]] = True
-    # The tree as a sparse matrix, one row per child (its parent link); a zero-length edge would
-    # read as no edge, hence the 1e-12.
-    has_parent = graph.parent >= 0
-    child = np.flatnonzero(has_parent)
-    step = np.linalg.norm(graph.positions[child] - graph.positions[graph.parent[child]], axis=1) + 1e-12
-    tree = csr_matrix((step, graph.parent[child], np.concatenate([[0], np.cumsum(has_parent)])), shape=(n, n))
+    # The tree as a sparse matrix of its (child, parent) edges; a zero-length edge would read as no
+    # edge, hence the 1e-12.
+    edges = graph.edges()
+    tree = csr_matrix((graph.edge_lengths() + 1e-12, (edges[:, 0], edges[:, 1])), shape=(n, n))
     along = dijkstra(tree, directed=False, indices=ends)
     touch = touch.reshape(ends.size, n)
     return np.where(touch, along, 0.0).max(axis=1)

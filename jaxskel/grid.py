@@ -19,6 +19,9 @@ from jaxskel.errors import InputError
 PAPER_SHAPE = (96, 96, 128)
 PAPER_VOXEL_SIZE = 0.015
 
+#: The 26 neighbour offsets of a voxel (or of a block of voxels), (26, 3).
+NEIGHBOURS_26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
+
 
 def _is_real(value) -> bool:
     # bool is an int to Python, but True is no voxel count or size.

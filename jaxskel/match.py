@@ -817,10 +817,8 @@ def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None, root
     """
     totals = np.asarray(totals, dtype=np.float64)
     if not root_is_head:
-        others = totals[1:]
-        if others.size and np.any(np.isfinite(others)):
-            return 1 + int(np.nanargmin(np.where(np.isfinite(others), others, np.nan)))
-        return 0
+        others = np.where(np.isfinite(totals[1:]), totals[1:], np.inf)
+        return 1 + int(np.argmin(others)) if np.isfinite(others).any() else 0
     best = 0
     ratio = 1.0 if switch_ratio is None else float(switch_ratio)
     for k in range(1, totals.shape[0]):

@@ -86,10 +86,8 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from jaxskel.errors import InputError, describe_array
 from jaxskel.graph import SkeletalGraph
-from jaxskel.grid import GridSpec
+from jaxskel.grid import NEIGHBOURS_26, GridSpec
 
-# The 26 neighbour offsets of a voxel (or block).
-_OFFSETS_26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
 
 
 
@@ -142,7 +140,7 @@ def _facing_masks(b: int) -> np.ndarray:
     n = b ** 3
     sub = np.stack([np.arange(n) // (b * b), (np.arange(n) // b) % b, np.arange(n) % b], axis=1)
     out = np.zeros(26, np.uint8)
-    for c, o in enumerate(_OFFSETS_26):
+    for c, o in enumerate(NEIGHBOURS_26):
         on_side = np.all(np.where(o > 0, sub == b - 1, np.where(o < 0, sub == 0, True)), axis=1)
         out[c] = int(np.sum(1 << np.arange(n)[on_side]))
     return out
@@ -200,9 +198,9 @@ class ScoopParams:
         if not (isinstance(self.head_probe_radius, (int, float)) and not isinstance(self.head_probe_radius, bool)
                 and np.isfinite(self.head_probe_radius) and self.head_probe_radius > 0):
             raise InputError(f"ScoopParams.head_probe_radius: expected a positive finite number of metres, got {self.head_probe_radius!r}")
-        object.__setattr__(self, "head_probe_radius", float(self.head_probe_radius))
         object.__setattr__(self, "block", int(self.block))
         object.__setattr__(self, "crown_radius", float(self.crown_radius))
+        object.__setattr__(self, "head_probe_radius", float(self.head_probe_radius))
         object.__setattr__(self, "step_factor", float(self.step_factor))
         object.__setattr__(self, "min_component_voxels", int(self.min_component_voxels))
 
@@ -222,9 +220,9 @@ class ScoopResult:
         status: ``"ok"`` (one component), ``"disconnected"`` (other components discarded) or
             ``"empty"`` (no occupied voxel).
         root_fill: the share (0-1) of the ball of ``ScoopParams.head_probe_radius`` around the
-            graph's root that the voxels of the seed's component fill; NaN for an empty grid. A head's crown fills
-            about 5/16 of a ball of the head's radius around it (the lens of two such balls, one
-            centred on the other's surface), a raised fist or forearm much less.
+            graph's root that the voxels of the seed's component fill; NaN for an empty grid. A
+            head's crown fills about 5/16 of a ball of the head's radius around it (the lens of two
+            such balls, one centred on the other's surface), a raised fist or forearm much less.
     """
 
     graph: SkeletalGraph
@@ -331,7 +329,7 @@ def scoop_skeleton(
     # Missing neighbours point to an extra node n_blocks without edges of its own (a sink), so the
     # table needs no masking.
     bstride = np.array([bshape[1] * bshape[2], bshape[2], 1])
-    nb = np.take(lut, blocks[:, None] + (_OFFSETS_26 @ bstride)[None, :])
+    nb = np.take(lut, blocks[:, None] + (NEIGHBOURS_26 @ bstride)[None, :])
     masks_ext = np.zeros(n_blocks + 1, np.uint8)  # the sink's mask is empty: it touches nothing
     masks_ext[:n_blocks] = masks
     facing = _FACING[b]
