@@ -15,8 +15,6 @@ from typing import NamedTuple
 
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from jaxskel.errors import InputError, describe_array
 from jaxskel.grid import NEIGHBOURS_26
@@ -63,6 +61,11 @@ class SkeletalGraph:
             component holding the seed); ``(0, 3)`` when unknown (e.g. after ``from_padded``).
         node_of_voxel: ``(V,)`` int64, the node that scooped each voxel of ``voxels``; -1 for voxels
             that were dropped as part of a too-small frontier component.
+        end_contacts: ``(K, 2)`` int64, the pairs ``(e, j)`` of an end node ``e`` and another node
+            ``j`` with a voxel of ``j`` a 26-neighbour of a voxel of ``e``, each pair once (both
+            orders when both are end nodes); ``(0, 2)`` when not given. ``scoop_skeleton`` finds them
+            on its blocks at a fraction of the voxels' cost (:func:`voxel_contacts`, which
+            :func:`cut_gaps` uses without them).
 
     Arrays are stored read-only. Derived quantities (``degree``, ``end_nodes``, ...) are computed on
     demand.
@@ -73,6 +76,7 @@ class SkeletalGraph:
     radius: Float[np.ndarray, "N"]
     voxels: Int[np.ndarray, "V 3"] = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.int64))
     node_of_voxel: Int[np.ndarray, "V"] = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    end_contacts: Int[np.ndarray, "K 2"] = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
     def __post_init__(self):
         positions = _readonly(self.positions, np.float64)
@@ -80,6 +84,7 @@ class SkeletalGraph:
         radius = _readonly(self.radius, np.float64)
         voxels = _readonly(self.voxels, np.int64).reshape(-1, 3)
         node_of_voxel = _readonly(self.node_of_voxel, np.int64).reshape(-1)
+        contacts = _readonly(self.end_contacts, np.int64)
         n = positions.shape[0]
         if positions.ndim != 2 or positions.shape[1] != 3:
             raise InputError(f"SkeletalGraph.positions: expected an (N, 3) array, got {describe_array(self.positions)}")
@@ -98,8 +103,15 @@ class SkeletalGraph:
         if node_of_voxel.size and (node_of_voxel.min() < -1 or node_of_voxel.max() >= n):
             raise InputError(f"SkeletalGraph.node_of_voxel: expected values in [-1, {n}), got "
                              f"[{node_of_voxel.min()}, {node_of_voxel.max()}]")
+        if contacts.size == 0:
+            contacts = contacts.reshape(0, 2)
+        if contacts.ndim != 2 or contacts.shape[1] != 2:
+            raise InputError(f"SkeletalGraph.end_contacts: expected a (K, 2) array of node pairs, got "
+                             f"{describe_array(self.end_contacts)}")
+        if contacts.size and (contacts.min() < 0 or contacts.max() >= n or np.any(contacts[:, 0] == contacts[:, 1])):
+            raise InputError(f"SkeletalGraph.end_contacts: expected pairs of two different nodes in [0, {n})")
         for name, value in (("positions", positions), ("parent", parent), ("radius", radius),
-                            ("voxels", voxels), ("node_of_voxel", node_of_voxel)):
+                            ("voxels", voxels), ("node_of_voxel", node_of_voxel), ("end_contacts", contacts)):
             object.__setattr__(self, name, value)
 
     # ------------------------------------------------------------------ structure
@@ -270,46 +282,98 @@ PRUNE_CUT_WEIGHT = 0.1  # metres off the rank of an end at a cut loop
 PRUNE_CUT_GAP = 0.4  # metres along the graph between the two sides of a cut
 
 
-def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
-    """For each node of ``ends``: the longest path along the graph (metres) from it to a node whose
-    voxels touch its own (26-neighbours). Scooping cuts each loop of the hull (a hand on the hip, a
-    forearm against the face) where its two fronts meet, and the nodes on the two sides of the cut
-    touch in the voxels but lie far apart along the tree; at a limb's own tip the touching nodes
-    are its neighbours along the branch. Zeros when the graph has no voxels (e.g. ``from_padded``)."""
-    ends = np.asarray(ends, dtype=np.int64)
-    gaps = np.zeros(ends.size)
+def voxel_contacts(graph: SkeletalGraph, nodes) -> Int[np.ndarray, "K 2"]:
+    """The pairs ``(a, j)`` of a node ``a`` of ``nodes`` and another node ``j`` with a voxel of one a
+    26-neighbour of a voxel of the other (voxels of node -1, dropped by scooping, belong to no node),
+    from ``graph.voxels``, sorted, each once: the reference for the end contacts that
+    ``scoop_skeleton`` finds on its blocks. ``(0, 2)`` without voxels."""
+    nodes = np.asarray(nodes, dtype=np.int64)
     nov = graph.node_of_voxel
-    if ends.size == 0 or graph.voxels.shape[0] == 0:
-        return gaps
+    n = graph.n_nodes
+    if graph.voxels.shape[0] == 0 or nodes.size == 0:
+        return np.zeros((0, 2), np.int64)
     # Linear indices into the voxels' bounding box, one voxel of margin (column by column: a
     # reduction over the short axis of the (V, 3) array costs ten times more).
     columns = [graph.voxels[:, i] for i in range(3)]
     lows = [int(c.min()) - 1 for c in columns]
     dims = [int(c.max()) - low + 2 for c, low in zip(columns, lows)]
-    strides = (dims[1] * dims[2], dims[2], 1)
+    strides = np.array([dims[1] * dims[2], dims[2], 1])
     linear = sum((c - low) * stride for c, low, stride in zip(columns, lows, strides))
     owner = np.full(dims[0] * dims[1] * dims[2], -1, np.int64)
     owner[linear] = nov
-    slot = np.full(graph.n_nodes + 1, -1, np.int64)  # last entry: no node (-1)
-    slot[ends] = np.arange(ends.size)
-    at_end = np.flatnonzero(slot[nov] >= 0)
-    if at_end.size == 0:
-        return gaps
-    other = owner[linear[at_end][:, None] + NEIGHBOURS_26 @ np.array(strides)]
-    mine = np.broadcast_to(nov[at_end][:, None], other.shape)
-    elsewhere = (other >= 0) & (other != mine)  # a voxel of another node (not empty, not dropped)
-    if not elsewhere.any():
+    wanted = np.zeros(n + 1, bool)  # the last entry: node -1
+    wanted[nodes] = True
+    at = np.flatnonzero(wanted[nov])
+    other = owner[linear[at][:, None] + NEIGHBOURS_26 @ strides]
+    mine = np.broadcast_to(nov[at][:, None], other.shape)
+    touching = (other >= 0) & (other != mine)
+    return node_pairs(mine[touching], other[touching], n)
+
+
+def node_pairs(a: Int[np.ndarray, "P"], b: Int[np.ndarray, "P"], n: int) -> Int[np.ndarray, "K 2"]:
+    """The distinct pairs ``(a[i], b[i])`` with ``a[i] != b[i]`` (nodes below ``n``), sorted."""
+    differ = a != b
+    keys = a[differ] * n + b[differ]
+    if n <= 1024:  # a table of all pairs is cheaper than sorting the (many repeated) keys
+        seen = np.zeros(n * n, bool)
+        seen[keys] = True
+        keys = np.flatnonzero(seen)
+    else:
+        keys = np.unique(keys)
+    return np.stack([keys // n, keys % n], axis=1)
+
+
+def _ancestors_and_depths(parent: np.ndarray, step: np.ndarray):
+    """For a tree of ``parent`` pointers (-1 at the root) and parent-edge lengths ``step``: the
+    (N, N) ancestor table (``anc[i, j]``: j is i or an ancestor of i) and each node's path length
+    from the root, by pointer jumping (log2 of the depth passes, no loop over nodes)."""
+    n = parent.size
+    jump = np.where(parent >= 0, parent, np.arange(n))
+    anc = np.eye(n, dtype=bool)
+    anc[np.arange(n), jump] = True
+    dist = step.copy()
+    while True:  # invariant: anc[i] holds the path from i to jump[i], dist[i] its length
+        further = jump[jump]
+        if np.array_equal(further, jump):
+            return anc, dist
+        anc |= anc[jump]
+        dist = dist + dist[jump]
+        jump = further
+
+
+def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
+    """For each node of ``ends``: the longest path along the graph (metres) from it to a node whose
+    voxels touch its own (26-neighbours). Scooping cuts each loop of the hull (a hand on the hip, a
+    forearm against the face) where its two fronts meet, and the nodes on the two sides of the cut
+    touch in the voxels but lie far apart along the tree; at a limb's own tip the touching nodes
+    are its neighbours along the branch. The touching pairs are ``graph.end_contacts`` when given
+    and ``ends`` are end nodes, else :func:`voxel_contacts`; zeros when the graph has no voxels
+    either (e.g. ``from_padded``)."""
+    ends = np.asarray(ends, dtype=np.int64)
+    gaps = np.zeros(ends.size)
+    if ends.size == 0:
         return gaps
     n = graph.n_nodes
-    touch = np.zeros(ends.size * n, bool)
-    touch[slot[mine[elsewhere]] * n + other[elsewhere]] = True
-    # The tree as a sparse matrix of its (child, parent) edges; a zero-length edge would read as no
-    # edge, hence the 1e-12.
-    edges = graph.edges()
-    tree = csr_matrix((graph.edge_lengths() + 1e-12, (edges[:, 0], edges[:, 1])), shape=(n, n))
-    along = dijkstra(tree, directed=False, indices=ends)
-    touch = touch.reshape(ends.size, n)
-    return np.where(touch, along, 0.0).max(axis=1)
+    given = graph.end_contacts
+    # the given contacts hold those of end nodes only
+    if given.shape[0] and np.all(graph.degree()[ends] <= 1):
+        contacts = given
+    else:
+        contacts = voxel_contacts(graph, ends)
+    slot = np.full(n, -1, np.int64)
+    slot[ends] = np.arange(ends.size)
+    keep = slot[contacts[:, 0]] >= 0
+    if not keep.any():
+        return gaps
+    first, second = contacts[keep, 0], contacts[keep, 1]
+    # tree path lengths through the lowest common ancestor, the deepest node both paths to the root share
+    has_parent = graph.parent >= 0
+    step = np.zeros(n)
+    step[has_parent] = np.linalg.norm(graph.positions[has_parent] - graph.positions[graph.parent[has_parent]], axis=1)
+    anc, dist = _ancestors_and_depths(graph.parent, step)
+    common = np.where(anc[first] & anc[second], dist, -np.inf).max(axis=1)
+    np.maximum.at(gaps, slot[first], dist[first] + dist[second] - 2.0 * common)
+    return gaps
 
 
 def prune_graph(
@@ -461,4 +525,9 @@ def prune_graph(
     new_parent = np.where(old_parent >= 0, new_index[np.maximum(old_parent, 0)], -1)
     nov = graph.node_of_voxel
     new_nov = np.where(nov >= 0, new_index[owner_arr[np.maximum(nov, 0)]], -1) if nov.size else nov
-    return SkeletalGraph(graph.positions[keep], new_parent, graph.radius[keep], graph.voxels, new_nov)
+    contacts = graph.end_contacts
+    if contacts.shape[0]:
+        # the remaining end nodes' contacts; a removed node's pass to the junction that takes its voxels
+        contacts = contacts[np.asarray(alive)[contacts[:, 0]]]
+        contacts = node_pairs(new_index[contacts[:, 0]], new_index[owner_arr[contacts[:, 1]]], keep.size)
+    return SkeletalGraph(graph.positions[keep], new_parent, graph.radius[keep], graph.voxels, new_nov, contacts)

@@ -60,6 +60,8 @@ over layer components (~10^2..10^3) and clusters (~10^2):
    joins the root, so that the graph's distances from the head run from the crown.
 7. **Scoop radius.** Each node's radius is the distance (metres) from the node to the farthest voxel
    of its cluster.
+8. **End contacts.** The nodes whose blocks touch an end node's blocks (``SkeletalGraph.end_contacts``,
+   for :func:`jaxskel.graph.cut_gaps`): the voxels' own contacts, at a tenth of their cost.
 
 Nodes are numbered depth-first from the root, so ``parent[i] < i``.
 
@@ -85,7 +87,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from jaxskel.errors import InputError, describe_array
-from jaxskel.graph import SkeletalGraph
+from jaxskel.graph import SkeletalGraph, node_pairs
 from jaxskel.grid import NEIGHBOURS_26, GridSpec
 
 
@@ -446,6 +448,18 @@ def scoop_skeleton(
     np.maximum.at(r2, node_b, (t * t).sum(axis=0) + corner.max(axis=0))
     n_scooped = int(bcount[mine].sum())
 
+    # end contacts: the nodes of blocks touching an end node's. A block's voxels are all one node's,
+    # and two blocks touch exactly when a voxel of one is a 26-neighbour of a voxel of the other, so
+    # these are the voxels' contacts (graph.voxel_contacts), from 26 looks per end block instead of
+    # per voxel.
+    degree = np.bincount(cl_parent_arr[1:], minlength=n_nodes) + (cl_parent_arr >= 0)
+    node_ext = np.append(block_node, -1)  # the sink: no block
+    at_end = np.flatnonzero(np.take(np.append(degree <= 1, False), block_node))  # -1, -2: the False
+    near = np.take(node_ext, nb[at_end])
+    mine = np.broadcast_to(block_node[at_end][:, None], near.shape)
+    touching = near >= 0
+    end_contacts = node_pairs(mine[touching], near[touching], n_nodes)
+
     # voxels -> nodes (the graph lists the seed component's voxels)
     node_v = np.take(block_node, vb)
     voxels = np.stack([x, y, z], axis=1)
@@ -455,7 +469,7 @@ def scoop_skeleton(
 
     vs = grid.voxel_size
     positions = np.asarray(grid.origin) + (pos + 0.5) * vs
-    graph = SkeletalGraph(positions, cl_parent_arr, np.sqrt(np.maximum(r2, 0.0)) * vs, voxels, node_v)
+    graph = SkeletalGraph(positions, cl_parent_arr, np.sqrt(np.maximum(r2, 0.0)) * vs, voxels, node_v, end_contacts)
     return ScoopResult(graph, seed, n_voxels, n_scooped, discarded,
                        STATUS_DISCONNECTED if n_disc else STATUS_OK,
                        _fill_near(voxels, pos[0], params.head_probe_radius / vs))

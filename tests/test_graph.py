@@ -10,7 +10,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from jaxskel.errors import InputError
-from jaxskel.graph import PaddedGraph, SkeletalGraph, cut_gaps, prune_graph
+from jaxskel.graph import PaddedGraph, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
 
 # Path lengths are sums of a few float64 norms: agreement to this is exact up to rounding.
 PATH_TOL = 1e-9
@@ -268,6 +268,57 @@ def test_cut_gaps_measure_the_path_to_the_farthest_touching_node():
     # without voxels (e.g. after the padded round trip) there is nothing to measure
     bare = SkeletalGraph(g.positions, g.parent, g.radius)
     np.testing.assert_array_equal(cut_gaps(bare, [ends["cut"]]), [0.0])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 40), st.integers(0, 2**31 - 1))
+def test_cut_gaps_equal_dijkstra_on_random_trees_with_random_contacts(n, seed):
+    rng = np.random.default_rng(seed)
+    parent = np.array([-1] + [int(rng.integers(0, i)) for i in range(1, n)])
+    positions = rng.normal(size=(n, 3))
+    # each node owns one voxel, three voxels apart from the next; then a few nodes own a second
+    # voxel beside another node's first, so those two touch
+    voxels, owner = [(3 * i, 0, 0) for i in range(n)], list(range(n))
+    touching = set()
+    for _ in range(int(rng.integers(0, 6))):
+        a, b = (int(v) for v in rng.integers(0, n, 2))
+        if a != b and all(a != t for t, _ in touching):  # one extra voxel per node: none shares a place
+            voxels.append((3 * a, 1, 0))
+            owner.append(b)
+            touching.add((a, b))
+    g = SkeletalGraph(positions, parent, np.ones(n), np.array(voxels).reshape(-1, 3), np.array(owner))
+    ends = g.end_nodes()
+    along = _scipy_distances(positions, parent)
+    expected = np.zeros(ends.size)
+    for k, e in enumerate(ends):  # a node's own neighbours along the tree own no voxel beside it here
+        for a, b in touching:
+            if e in (a, b):
+                expected[k] = max(expected[k], along[a, b])
+    np.testing.assert_allclose(cut_gaps(g, ends), expected, atol=PATH_TOL)
+    # the same from the contacts given with the graph, as scooping gives them
+    given_contacts = SkeletalGraph(positions, parent, np.ones(n), g.voxels, g.node_of_voxel, voxel_contacts(g, ends))
+    np.testing.assert_allclose(cut_gaps(given_contacts, ends), expected, atol=PATH_TOL)
+    both_ways = touching | {(b, a) for a, b in touching}
+    assert {tuple(p) for p in voxel_contacts(g, ends)} == {(a, b) for a, b in both_ways if a in set(ends.tolist())}
+
+
+def test_prune_keeps_the_end_contacts_of_the_remaining_ends():
+    g, ends = _stub_at_a_cut()
+    with_contacts = SkeletalGraph(g.positions, g.parent, g.radius, g.voxels, g.node_of_voxel,
+                                  voxel_contacts(g, g.end_nodes()))
+    for cut_weight in (0.0, 0.1):
+        p = prune_graph(with_contacts, min_end_nodes=3, cut_weight=cut_weight)
+        assert p.n_nodes < g.n_nodes
+        np.testing.assert_array_equal(p.end_contacts, voxel_contacts(p, p.end_nodes()))
+    # the voxels lie apart but for the cut: end 14 touches node 40, and node 40 is no end
+    np.testing.assert_array_equal(with_contacts.end_contacts, [[14, 40]])
+
+
+def test_end_contacts_must_be_pairs_of_two_nodes():
+    g = _graph_from_chains([(0, (0, 0, -1), 3)])
+    for bad in (np.array([[1, 1]]), np.array([[0, 7]]), np.array([[-1, 2]])):
+        with pytest.raises(InputError, match="end_contacts"):
+            SkeletalGraph(g.positions, g.parent, g.radius, end_contacts=bad)
 
 
 def test_prune_removes_an_end_at_a_cut_loop_first():

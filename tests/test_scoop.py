@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from skimage.measure import euler_number
 
 from jaxskel.errors import InputError
-from jaxskel.graph import PRUNE_CUT_GAP, cut_gaps, prune_graph
+from jaxskel.graph import PRUNE_CUT_GAP, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
 from jaxskel.grid import GridSpec
 from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, scoop_skeleton
 
@@ -283,6 +283,20 @@ def test_root_fill_tells_a_crown_from_a_raised_fist(block):
 
     assert fist.root_fill < MatchOptions().min_head_fill < head.root_fill
     assert np.isnan(scoop_skeleton(np.zeros(GRID.shape, bool), GRID).root_fill)
+
+
+@pytest.mark.parametrize("block", BLOCKS)
+@pytest.mark.parametrize("pose", ["t", "walk", "loop"])
+def test_end_contacts_from_blocks_equal_those_of_the_voxels(block, pose):
+    occ, _ = bench.synthetic_body(pose, GRID)
+    g = scoop_skeleton(occ, GRID, ScoopParams(block=block)).graph
+    expected = voxel_contacts(g, g.end_nodes())
+    assert expected.shape[0] >= g.end_nodes().size  # every end touches at least its parent
+    np.testing.assert_array_equal(g.end_contacts, expected)
+    bare = SkeletalGraph(g.positions, g.parent, g.radius, g.voxels, g.node_of_voxel)
+    np.testing.assert_array_equal(cut_gaps(g, g.end_nodes()), cut_gaps(bare, g.end_nodes()))
+    pruned = prune_graph(g)
+    np.testing.assert_array_equal(pruned.end_contacts, voxel_contacts(pruned, pruned.end_nodes()))
 
 
 def test_on_a_hand_on_hip_body_only_the_cut_stub_is_a_cut_end():
