@@ -1,8 +1,8 @@
 """End-node labelling accuracy on real scooped CMU hulls (issue 5).
 
 Every ``--step``-th frame (frames 0, step, 2 step, ...; ``--offset K`` starts at frame K) of each
-Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match exactly as
-:class:`jaxskel.pipeline.PoseEstimator` chains them (the sequence's 10-camera ring rig of
+Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match
+(and :func:`jaxskel.pipeline.place_head`) exactly as :class:`jaxskel.pipeline.PoseEstimator` chains them (the sequence's 10-camera ring rig of
 :func:`jaxskel.batch.sequence_rig`, the pipeline's default carve, scoop and prune parameters, the
 subject's ASF template, ``template_descriptors(template)``); the fit is not run. The labels are
 then scored against the mocap joints.
@@ -19,8 +19,9 @@ Definitions
 - (b) **ignoring left/right**: the node labelled J may instead lie within 0.10 m of J's mirror
   joint (HandL <-> HandR, FootL <-> FootR; the head is its own mirror): a hand labelled as the
   other hand counts as right. A frame is correct when all five are right in this sense.
-- **Reachable**: the frame's pruned graph has, for each of the five joints, some end node within
-  0.10 m of it. Only these frames can be labelled correctly (the labelling chooses among end nodes,
+- **Reachable**: the frame's pruned graph (its head node at the crown where the method labelled
+  the head away from the root, :func:`jaxskel.pipeline.place_head`) has, for each of the five
+  joints, some end node within 0.10 m of it. Only these frames can be labelled correctly (the labelling chooses among end nodes,
   it cannot create one); the share of reachable frames measures the graph, the accuracy among them
   the labelling.
 - A frame whose carve is empty has no labels: it is wrong and not reachable.
@@ -154,7 +155,9 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                 t0 = time.perf_counter()
                 labels = match.label_graph(padded, descriptors[name], opts, root_fill=staged.scooped.root_fill)
                 match_ms[name].append(1000 * (time.perf_counter() - t0))
-                score = score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth)
+                # a head labelled away from the root goes to its crown, as in the pipeline
+                placed = pipeline.place_head(graph, labels, staged.carved.grid, options.scoop.crown_radius)
+                score = score_frame(placed.positions, labels.end_nodes, labels.nodes[:5], truth)
                 status = carve_status if carve_status != "ok" else labels.status
                 c = counts[name]
                 c.update(frames=1, **{f"status:{status}": 1})

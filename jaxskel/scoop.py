@@ -82,7 +82,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from jaxtyping import Array, Bool
+from jaxtyping import Array, Bool, Float
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
@@ -175,7 +175,9 @@ class ScoopParams:
             voxel, measured from the point of the head's branch this far along it (module
             docstring, step 6). Default 0.16: the crown of a head bent 90 degrees lies about 0.14 m
             from the highest voxel, and the point 0.16 m down the branch is about the neck. 0: the
-            root stays at the highest voxel (the paper's seed).
+            root stays at the highest voxel (the paper's seed). The pipeline moves a head labelled
+            at another end node to its crown within the same radius (:func:`head_crown`,
+            :func:`jaxskel.pipeline.place_head`).
         head_probe_radius: metres (default 0.10): ``ScoopResult.root_fill`` is the share of the
             ball of this radius around the root that the hull fills, a head or not a head (see
             :attr:`jaxskel.match.MatchOptions.min_head_fill`).
@@ -595,6 +597,51 @@ def _crown(cl_parent, pos, count, block_node, vb, xyz, reach):
             break
         merged.append(k)
     return anchor + d.max() * toward / length, merged
+
+
+def head_crown(graph: SkeletalGraph, node: int, grid: GridSpec, reach: float = 0.16) -> Float[np.ndarray, "3"]:
+    """The crown (world metres) of a head whose end node ``node`` is not the root: the apex of the
+    cap of the hull's voxels within one voxel of the farthest from the anchor, among those within
+    ``reach`` metres of the node, where the anchor is the point ``reach`` along the graph from the
+    node towards the root (on a head: about the neck). The root's own crown (``_crown``) keeps to
+    the voxels of the head's nodes; this one takes every voxel of the graph, whichever node scooped
+    it.
+
+    Why: when a raised hand is the highest voxel and its arm lies against the head, the arm's scoops
+    take in the top of the head, and the head's end node is what is left, a remnant 10-17 cm below
+    the top (13_29, 13_18, 13_17). Measured from the neck, the top of the head is still the head's
+    farthest point. Returns the node's own position when the graph has no voxels or ``reach`` is 0.
+    """
+    node = int(node)
+    here = graph.positions[node]
+    if reach <= 0 or graph.voxels.shape[0] == 0:
+        return here
+    k, walked, anchor = node, 0.0, here
+    while graph.parent[k] >= 0:
+        up = int(graph.parent[k])
+        step = float(np.linalg.norm(graph.positions[up] - graph.positions[k]))
+        if walked + step >= reach:
+            anchor = graph.positions[k] + (reach - walked) / step * (graph.positions[up] - graph.positions[k])
+            break
+        walked += step
+        k = up
+        anchor = graph.positions[k]
+    vs = grid.voxel_size
+    # per axis, in voxels (1-D arrays: NumPy's fastest layout here)
+    at = (here - np.asarray(grid.origin)) / vs - 0.5  # the node, in voxel indices
+    zero = (anchor - np.asarray(grid.origin)) / vs - 0.5
+    columns = [graph.voxels[:, i].astype(np.float64) for i in range(3)]
+    near = sum((c - a) ** 2 for c, a in zip(columns, at)) <= (reach / vs) ** 2
+    v = [c[near] - a for c, a in zip(columns, zero)]
+    if v[0].size == 0:
+        return here
+    d = np.sqrt(sum(c * c for c in v))
+    cap = d >= d.max() - 1.0
+    toward = np.array([c[cap].mean() for c in v])
+    length = float(np.linalg.norm(toward))
+    if length == 0.0:
+        return here
+    return anchor + d.max() * vs * toward / length
 
 
 def _walk(fparent, fdepth, fcount, fthick, min_voxels):

@@ -17,7 +17,7 @@ from skimage.measure import euler_number
 from jaxskel.errors import InputError
 from jaxskel.graph import PRUNE_CUT_GAP, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
 from jaxskel.grid import GridSpec
-from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, scoop_skeleton
+from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, head_crown, scoop_skeleton
 
 _spec = importlib.util.spec_from_file_location(
     "bench_scoop", pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_scoop.py")
@@ -283,6 +283,54 @@ def test_root_fill_tells_a_crown_from_a_raised_fist(block):
 
     assert fist.root_fill < MatchOptions().min_head_fill < head.root_fill
     assert np.isnan(scoop_skeleton(np.zeros(GRID.shape, bool), GRID).root_fill)
+
+
+def head_remnant():
+    """A head whose end node is a remnant below its top: a ball of radius 6 voxels centred on voxel
+    (48, 48, 90) on a neck, and a raised arm (a rod at j = 62 up to k = 104, its top the root).
+    The graph runs root (the arm's top) -> shoulder -> neck -> node 3, 4 voxels below the ball's
+    centre and 10 (0.15 m) below its top voxel; the top half of the ball belongs to the arm's node,
+    as when the arm's scoops take in the top of the head. Returns the graph and the top voxel."""
+    i, j, k = _index_grid()
+    occ = (i - 48) ** 2 + (j - 48) ** 2 + (k - 90) ** 2 <= 36
+    occ |= ((i - 48) ** 2 + (j - 48) ** 2 <= 9) & (k >= 60) & (k < 86)
+    occ |= ((i - 48) ** 2 + (j - 62) ** 2 <= 4) & (k >= 60) & (k <= 104)
+    voxels = np.argwhere(occ)
+    owner = np.where(voxels[:, 2] >= 90, 0, 3)
+    nodes = np.array([(48, 62, 104), (48, 60, 70), (48, 48, 72), (48, 48, 86)])
+    graph = SkeletalGraph(GRID.index_to_world(nodes), np.array([-1, 0, 1, 2]), np.full(4, 0.05), voxels, owner)
+    return graph, np.array([48, 48, 96])
+
+
+def test_head_crown_finds_the_top_of_a_head_whose_top_another_node_scooped():
+    graph, top = head_remnant()
+    crown = head_crown(graph, 3, GRID, 0.16)
+    # the anchor lies 0.16 m down from node 3 on the axis; the top voxel is the ball's farthest
+    assert np.linalg.norm(crown - GRID.index_to_world(top)) < 0.5 * VOX
+    assert np.linalg.norm(graph.positions[3] - GRID.index_to_world(top)) == pytest.approx(10 * VOX)
+    # no voxels, or no reach: the node stays where it is
+    bare = SkeletalGraph(graph.positions, graph.parent, graph.radius)
+    np.testing.assert_array_equal(head_crown(bare, 3, GRID, 0.16), graph.positions[3])
+    np.testing.assert_array_equal(head_crown(graph, 3, GRID, 0.0), graph.positions[3])
+
+
+def test_place_head_moves_only_a_head_labelled_away_from_the_root():
+    from jaxskel.match import Labels
+    from jaxskel.pipeline import place_head
+
+    graph, top = head_remnant()
+
+    def labels(head):
+        return Labels(nodes=np.array([head, -1, -1, -1, -1, 2, 1]), end_nodes=np.array([0, 3]), spurious=np.zeros(0, np.int64),
+                      cost_matrix=np.zeros((2, 5)), match_costs=np.zeros(5), status="too_few_end_nodes", num_end_nodes=2)
+
+    placed = place_head(graph, labels(3), GRID, 0.16)
+    assert np.linalg.norm(placed.positions[3] - GRID.index_to_world(top)) < 0.5 * VOX
+    np.testing.assert_array_equal(placed.positions[:3], graph.positions[:3])
+    np.testing.assert_array_equal(placed.node_of_voxel, graph.node_of_voxel)
+    # the root is placed by scooping; an unlabelled head or no reach changes nothing
+    for head, reach in ((0, 0.16), (-1, 0.16), (3, 0.0)):
+        assert place_head(graph, labels(head), GRID, reach) is graph
 
 
 @pytest.mark.parametrize("block", BLOCKS)
