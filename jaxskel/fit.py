@@ -18,7 +18,10 @@ optimistix's Levenberg-Marquardt:
   attracted to the nearest edge of the skeletal graph (the 3-vector from the closest point of that
   edge). The nearest edge is chosen inside the residual, among the ``candidates_per_bone`` edges
   nearest to the bone in the initial pose; the choice carries no gradient, the distance to the
-  chosen edge does (the gradient of a min, right almost everywhere).
+  chosen edge does (the gradient of a min, right almost everywhere). Each bone looks only at its
+  own branch of the graph, and an arm only at its branch off the trunk, and only where that part
+  is about as long as the arm (``FitParams.free_arm_length``): an arm hanging against the torso
+  has no branch of its own in the hull's graph.
 * Label residuals: the end joints (Head, HandL, HandR, FootL, FootR) are attracted to their
   labelled nodes, Neck and Pelvis more weakly (eq. 6 places them only roughly).
 * Robustness: every residual vector passes through a Huber weight (``huber_delta``): plain least
@@ -83,6 +86,8 @@ def _ancestor_matrix() -> np.ndarray:
 _ANCESTORS = _ancestor_matrix()
 
 SOLVERS = ("levenberg_marquardt", "gauss_newton", "dogleg")
+# FitParams.free_arm_length's default (see there).
+FREE_ARM_LENGTH = 0.85
 
 
 class FitParams(eqx.Module):
@@ -105,6 +110,16 @@ class FitParams(eqx.Module):
       edges, fold the shoulders across the chest (measured on CMU hulls: shoulders ~27 cm off after
       the fit although the initialisation had them within ~3 cm). It biases the girdle towards the
       initialisation, so it is off for graphs that do show the upper arms.
+    - ``free_arm_length`` (0.85; with ``branches``): the upper arm and forearm are drawn to their
+      branch less the trunk (the graph path head -> pelvis), and only where that part of the
+      branch is at least this many times the arm's length (upper arm + forearm). A free arm's
+      branch leaves the trunk at the shoulders and is longer than the arm; an arm hanging by the
+      torso merges with it in the hull, and its branch leaves the trunk near the hand, a stub that
+      would fold the arm onto the spine (the elbows' estimates lay 9-24 cm to the inside of the
+      mocap elbows). Measured on every 20th frame of the Table 1 sequences (977 frames): elbows'
+      median errors 168 / 100 -> 83 / 68 mm, shoulders' 69 / 63 -> 45 / 46 mm, all joints within
+      100 mm in 25.4 -> 37.2 % of frames (0.7: 32.9 %; 0.8-0.9: 36.7-37.3 %; on the frames between,
+      25.2 -> 36.4-37.8 %). 0: every bone drawn to its whole branch, as before.
     - ``rtol`` (3e-2), ``atol`` (3e-3 m): optimistix's termination tolerances (on the parameters
       and on the residuals). On real graphs Gauss-Newton converges only linearly (large residuals
       remain: arms without graph edges, the girdle prior), and the last steps creep along flat
@@ -135,6 +150,7 @@ class FitParams(eqx.Module):
     inner_weight: Real[ArrayLike, ""] = 0.3
     huber_delta: Real[ArrayLike, ""] = 0.05
     girdle_prior_weight: Real[ArrayLike, ""] = 0.0
+    free_arm_length: Real[ArrayLike, ""] = FREE_ARM_LENGTH
     rtol: Real[ArrayLike, ""] = 3e-2
     atol: Real[ArrayLike, ""] = 3e-3
     samples_per_bone: int = eqx.field(static=True, default=3)
@@ -255,6 +271,14 @@ def _bone_branches() -> np.ndarray:
 
 
 _BONE_BRANCH = _bone_branches()
+# The upper arms and forearms: with ``FitParams.free_arm_length`` > 0 they are not drawn to the trunk's
+# edges (the graph path head -> pelvis).
+_ARM_BONES = np.array([JOINTS[c][:-1] in ("Elbow", "Hand") for _, c in BONES])
+_BONE_TO = {JOINTS[c]: b for b, (_, c) in enumerate(BONES)}  # bone index by its child joint
+# Each arm bone's arm: its upper arm and forearm (other bones: the left arm's, unused).
+_ARM_OF_BONE = np.array([[_BONE_TO["Elbow" + side], _BONE_TO["Hand" + side]]
+                         for side in (JOINTS[c][-1] if _ARM_BONES[b] else "L" for b, (_, c) in enumerate(BONES))], np.int32)
+_TRUNK = np.array([LABELLED_JOINTS.index("Head"), LABELLED_JOINTS.index("Pelvis")], np.int32)
 # The shoulder and hip joints and the joints they hang from (the girdle prior).
 _GIRDLE_JOINT = np.array([JOINT_INDEX[j] for j in ("ShoulderL", "ShoulderR", "HipL", "HipR")], np.int32)
 _GIRDLE_ANCHOR = np.array([JOINT_INDEX[j] for j in ("Neck", "Neck", "Pelvis", "Pelvis")], np.int32)
@@ -283,10 +307,12 @@ def _root_paths(parent, mask, nodes):
     return (jnp.right_shift(rows, (idx % 32)[None, :]) & 1).astype(bool) & mask[None, :]
 
 
-def _branch_edges(graph: PaddedGraph, labels, label_mask):
+def _branch_edges(graph: PaddedGraph, labels, label_mask, arms_off_trunk=False):
     """(B, M) bool: the edges each bone may be attracted to: those on the graph path between the
     labelled nodes of its branch (:data:`_BONE_BRANCH`; each label snapped to its nearest node).
-    Every valid edge when a label is missing or the path is empty."""
+    Every valid edge when a label is missing or the path is empty. ``arms_off_trunk`` (a bool,
+    traced or not): the upper arms' and forearms' paths less the trunk's (head to pelvis), where
+    that leaves any edge."""
     pos = jnp.asarray(graph.positions)
     mask = jnp.asarray(graph.mask)
     d2 = sum((labels[:, k][:, None] - pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
@@ -294,6 +320,10 @@ def _branch_edges(graph: PaddedGraph, labels, label_mask):
     on_path = _root_paths(jnp.asarray(graph.parent), mask, nodes)  # (7, M)
     a, b = _BONE_BRANCH[:, 0], _BONE_BRANCH[:, 1]
     path = on_path[a] ^ on_path[b]  # edge (i, parent i) is on the path between the two nodes
+    trunk = on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]
+    off = path & ~trunk[None, :] & label_mask[_TRUNK[0]] & label_mask[_TRUNK[1]]
+    use_off = jnp.asarray(_ARM_BONES) & jnp.any(off, axis=1) & arms_off_trunk
+    path = jnp.where(use_off[:, None], off, path)
     known = label_mask[a] & label_mask[b] & jnp.any(path, axis=1)
     return jnp.where(known[:, None], path, mask[None, :])
 
@@ -478,7 +508,13 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
     init_joints = jnp.asarray(init_joints, dtype)
     n_cand = min(params.candidates_per_bone, seg_a.shape[0])
     if params.branches:
-        allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask)
+        allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask, params.free_arm_length > 0)
+        # An arm whose path off the trunk is shorter than ``free_arm_length`` arm lengths lies along
+        # the torso: only the labels, the bone lengths and the girdle prior place it.
+        seg_len = jnp.sqrt(jnp.sum((seg_b - seg_a) ** 2, axis=1)) * valid
+        arm_len = lengths[_ARM_OF_BONE[:, 0]] + lengths[_ARM_OF_BONE[:, 1]]
+        free = (allowed.astype(dtype) @ seg_len) >= params.free_arm_length * arm_len
+        bone_w = jnp.where(jnp.asarray(_ARM_BONES) & ~free, 0.0, bone_w).astype(dtype)
     else:
         allowed = jnp.broadcast_to(valid[None, :], (N_BONES, seg_a.shape[0]))
     cand, cand_valid = _candidate_edges(init_joints, seg_a, allowed, n_cand)

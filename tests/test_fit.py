@@ -17,7 +17,7 @@ from jaxtyping import TypeCheckError
 from jaxskel import fit, skeleton
 from jaxskel.camera import rodrigues
 from jaxskel.errors import InputError
-from jaxskel.graph import PaddedGraph
+from jaxskel.graph import PaddedGraph, SkeletalGraph
 from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, symmetric_template
 
 # The issue's acceptance bounds.
@@ -27,8 +27,11 @@ INIT_PERTURBATION = 0.10  # m: largest joint displacement of a perturbed initial
 # Finite differences in float32 through an iterative solve: the solve is converged to ~1e-6 m, so
 # a central difference with a 1 mm step carries ~1e-3 absolute noise on derivatives of order 1.
 # A bone sample next to a graph node may switch edges within one step (a kink of the fitted pose),
-# so each derivative is the median of central differences with steps of 0.5, 1 and 2 mm.
-FD_STEPS = (5e-4, 1e-3, 2e-3)
+# so each derivative is the median of central differences with steps of 0.25 to 4 mm. (With the
+# arms drawn to their branches off the trunk, FitParams.free_arm_length, two of the three steps
+# 0.5, 1 and 2 mm met such a switch on one bone of frame 2: -0.050 and -0.052 against -0.043 from
+# the other steps and the analytic gradient.)
+FD_STEPS = (2.5e-4, 5e-4, 1e-3, 2e-3, 4e-3)
 FD_ATOL = 5e-3
 FD_RTOL = 1e-2
 # A template 2 % short of the subject: the fit keeps residuals, so the derivatives are not trivial,
@@ -366,6 +369,57 @@ def test_builtin_asf_template_fits_its_own_poses():
     res = fit.fit_skeleton(sg.graph, template, init, sg.labelled)
     np.testing.assert_allclose(bone_lengths_of(res.joints), template.bone_lengths, atol=BONE_LENGTH_TOL)
     assert joint_errors(res.joints, pose).max() < POSE_TOL
+
+
+def _merged_arms_graph(pose, step=0.03):
+    """The graph scooping gives for a body whose arms hang against the torso, merged with it in
+    the hull: the trunk chain head -> pelvis, the legs, and per arm only a stub from the trunk at
+    the pelvis to the hand. Returns the padded graph and the seven labels (at the true joints)."""
+    J = skeleton.JOINT_INDEX
+    pos, par = [pose[J["Head"]]], [-1]
+
+    def chain(start, a, b):
+        n = max(1, int(round(np.linalg.norm(b - a) / step)))
+        for i in range(1, n + 1):
+            pos.append(a + (b - a) * i / n)
+            par.append(start)
+            start = len(pos) - 1
+        return start
+
+    nodes = {"Head": 0, "Neck": chain(0, pose[J["Head"]], pose[J["Neck"]])}
+    nodes["Pelvis"] = chain(nodes["Neck"], pose[J["Neck"]], pose[J["Pelvis"]])
+    for s in "LR":
+        knee = chain(chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hip" + s]]), pose[J["Hip" + s]], pose[J["Knee" + s]])
+        nodes["Foot" + s] = chain(knee, pose[J["Knee" + s]], pose[J["Foot" + s]])
+        nodes["Hand" + s] = chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hand" + s]])
+    graph = SkeletalGraph(np.array(pos), np.array(par), np.full(len(pos), 0.05)).to_padded(128)
+    return graph, np.array([pos[nodes[j]] for j in skeleton.LABELLED_JOINTS], np.float32)
+
+
+def test_arms_along_the_torso_are_not_folded_onto_the_spine():
+    J = skeleton.JOINT_INDEX
+    pose = np.asarray(TEMPLATE.rest_positions, np.float64)  # arms hanging at the sides
+    graph, labelled = _merged_arms_graph(pose)
+    mask = np.ones(7, bool)
+    init = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, graph))
+    lengths = jnp.asarray(TEMPLATE.bone_lengths, jnp.float32)
+    arms, elbows, shoulders = fit._ARM_BONES, [J["ElbowL"], J["ElbowR"]], [J["ShoulderL"], J["ShoulderR"]]
+    # Each hand's branch leaves the trunk at the pelvis: 0.26 m off the trunk, under 0.85 x the
+    # arm's 0.55 m, so the arm's bones are drawn to no edge; where the graph has the whole arm,
+    # they are.
+    args, _ = fit._prepare_args(graph, lengths, init, labelled, mask, fit.FitParams())
+    assert np.all(np.asarray(args.bone_w)[arms] == 0) and np.all(np.asarray(args.bone_w)[~arms] > 0)
+    whole = fit.sample_graph_from_joints(pose)
+    args, _ = fit._prepare_args(whole.graph, lengths, pose, jnp.asarray(whole.labelled), mask, fit.FitParams())
+    assert np.all(np.asarray(args.bone_w) > 0)
+    # The labels, the bone lengths and the initialisation then hold the arms at the sides.
+    joints = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled).joints)
+    assert np.all(joint_errors(joints[elbows], pose[elbows]) < 0.02)
+    assert np.all(joint_errors(joints[shoulders], pose[shoulders]) < 0.02)
+    # Drawn to their whole branch (free_arm_length=0), the arms fold onto the spine: the elbows
+    # end within 1 cm of the torso's axis (x = 0), 27 cm from the truth.
+    folded = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=fit.FitParams(free_arm_length=0.0)).joints)
+    assert np.all(np.abs(folded[elbows, 0]) < 0.01) and np.all(joint_errors(folded[elbows], pose[elbows]) > 0.2)
 
 
 def test_branch_edges_follow_the_tree_paths_between_labels():
