@@ -707,11 +707,24 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
     nodes = jnp.where(valid[:, None], jnp.asarray(graph.positions, dtype) - anchor[None, :], 1e3)
     t = (jnp.arange(_INIT_SAMPLES, dtype=dtype) + 0.5) / _INIT_SAMPLES
 
+    # The arms' bones are scored against the nodes off the trunk (the path between the Head and
+    # Pelvis labels), as the fit draws them (FitParams.free_arm_length): an arm hanging against the
+    # torso otherwise picks the bend that lays it on the spine. Every 20th Table 1 frame, after
+    # the fit: elbows 83 / 68 -> 81 / 66 mm, all joints within 100 mm 37.2 -> 38.3 % (frames
+    # between: 37.6 -> 38.4 %).
+    graph_pos = jnp.asarray(graph.positions, dtype)
+    label_d2 = sum((lab[:, k][:, None] - graph_pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
+    on_path = _root_paths(jnp.asarray(graph.parent), valid, _argmin_last(jnp.where(valid[None, :], label_d2, jnp.inf)))
+    trunk = (on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]) & mask[_TRUNK[0]] & mask[_TRUNK[1]]
+    arm_nodes = jnp.where(trunk[:, None], 1e3, nodes)
+
     def bone_costs(joints, bones=np.arange(N_BONES)):  # capped squared distances of each bone's samples
         p, c = joints[_BONE_PARENT[bones]] - anchor[None, :], joints[_BONE_CHILD[bones]] - anchor[None, :]
         pts = (p[:, None, :] + t[None, :, None] * (c - p)[:, None, :]).reshape(-1, 3)
-        d2 = jnp.minimum(_nearest_node_d2(pts, nodes), _INIT_COST_CAP)
-        return d2.reshape(len(bones), _INIT_SAMPLES).sum(axis=1)
+        arm = np.repeat(_ARM_BONES[bones], _INIT_SAMPLES)
+        d2 = jnp.concatenate([_nearest_node_d2(pts[~arm], nodes), _nearest_node_d2(pts[arm], arm_nodes)])
+        order = np.argsort(np.concatenate([np.flatnonzero(~arm), np.flatnonzero(arm)]))
+        return jnp.minimum(d2[order], _INIT_COST_CAP).reshape(len(bones), _INIT_SAMPLES).sum(axis=1)
 
     def limb_and_torso_costs(lat, bend):
         bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)))
