@@ -61,7 +61,8 @@ over layer components (~10^2..10^3) and clusters (~10^2):
 7. **Scoop radius.** Each node's radius is the distance (metres) from the node to the farthest voxel
    of its cluster.
 8. **End contacts.** The nodes whose blocks touch an end node's blocks (``SkeletalGraph.end_contacts``,
-   for :func:`jaxskel.graph.cut_gaps`): the voxels' own contacts, at a tenth of their cost.
+   for :func:`jaxskel.graph.cut_gaps`): the voxels' own contacts, from 26 looks per end block
+   instead of per end voxel (about 0.15 ms per frame, against 0.45-0.7 ms from the voxels).
 
 Nodes are numbered depth-first from the root, so ``parent[i] < i``.
 
