@@ -591,6 +591,14 @@ _LIMBS = tuple(
 _BONE_OF_CHILD = {c: b for b, (_, c) in enumerate(BONES)}
 _LABEL_OF_JOINT = {j: i for i, j in enumerate(_LABEL_JOINT.tolist())}
 # Bones of each limb and of the torso (for the per-limb costs of the initialisation's search).
+# The initialisation takes an arm's bend from the graph only where its branch off the trunk is at
+# least this many times the arm's length; else the elbow hangs. Every 20th Table 1 frame, after
+# the fit: all joints within 100 mm 38.3 % -> 47.4 % at 0.85, 50.4 % at 0.7, 48.8 % at 0.6,
+# 45.1 % at 0.5 (frames between: 38.4 % -> 46.4 % at 0.85, 49.5 % at 0.7).
+_BEND_ARM_LENGTH = 0.7
+_ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
+_ELBOW_BONES = np.array([_BONE_TO["ElbowL"], _BONE_TO["ElbowR"]])
+_HAND_LABELS = np.array([LABELLED_JOINTS.index("HandL"), LABELLED_JOINTS.index("HandR")])
 _LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
 _TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
 # The search: 12 bends per limb; with neither the legs' left axis nor all four limb labels, first
@@ -733,16 +741,30 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
 
     limb_bones = np.array([b for pair in _LIMB_BONES for b in pair])
 
-    def limb_costs(lat, bend):  # (4,): the limbs' bones only
-        bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)), limb_bones)
-        return bc[0::2] + bc[1::2]
+    def limb_costs_and_elbows(lat, bend):  # (4,): the limbs' bones only; (2,): the elbows' heights
+        joints = pose_for(lat, jnp.full(len(_LIMBS), bend))
+        bc = bone_costs(joints, limb_bones)
+        return bc[0::2] + bc[1::2], joints[_ELBOWS, 2]
 
     fine = jnp.arange(_N_BENDS, dtype=dtype) * (2 * np.pi / _N_BENDS)
 
+    # An arm whose branch off the trunk is shorter than _BEND_ARM_LENGTH arm lengths lies along
+    # the torso, and its branch says nothing of the bend: its elbow hangs, the lowest of the bends.
+    # (The fit draws an arm to its branch only from FitParams.free_arm_length, 0.85, up.)
+    edge_len = jnp.where(valid & (jnp.asarray(graph.parent) >= 0),
+                         _norm3(graph_pos - graph_pos[jnp.clip(jnp.asarray(graph.parent), 0, None)]), 0.0)
+    arm_paths = (on_path[_TRUNK[0]][None, :] ^ on_path[_HAND_LABELS]) & ~trunk[None, :]  # (2, M)
+    arm_lengths = lengths[_ARM_OF_BONE[_ELBOW_BONES, 0]] + lengths[_ARM_OF_BONE[_ELBOW_BONES, 1]]
+    known = mask[_TRUNK[0]] & mask[_TRUNK[1]] & mask[_HAND_LABELS]
+    bend_from_graph = ~known | (arm_paths.astype(dtype) @ edge_len >= _BEND_ARM_LENGTH * arm_lengths)
+
     def labels_axis():
-        """The torso keeps the labels' left-right axis; the graph picks each limb's bend only."""
-        limbs = jax.vmap(lambda bd: limb_costs(lat0, bd))(fine)
-        return lat0, fine[jnp.argmin(limbs, axis=0)]
+        """The torso keeps the labels' left-right axis; the graph picks each limb's bend only (an
+        arm along the torso hangs its elbow)."""
+        limbs, elbow_heights = jax.vmap(lambda bd: limb_costs_and_elbows(lat0, bd))(fine)
+        bends = fine[jnp.argmin(limbs, axis=0)]
+        hanging = fine[jnp.argmin(elbow_heights, axis=0)]
+        return lat0, bends.at[:2].set(jnp.where(bend_from_graph, bends[:2], hanging))
 
     def searched_axis():
         """Turns of the torso about the up axis, each with the best of a few bends per limb, then
@@ -876,7 +898,9 @@ def init_joints_from_labels(
     template's rest offsets, turned with the torso. Elbows and knees come from two-bone inverse
     kinematics towards the hand and foot nodes: bent as in the template, or, when ``graph`` is
     given, along whichever of 12 bends around the shoulder-hand (hip-foot) axis puts the limb's
-    bones closest to the graph. Bone lengths are exactly the template's (or ``bone_lengths``).
+    bones closest to the graph (an arm's: to the nodes off the trunk; an arm whose branch off the
+    trunk is shorter than 0.7 arm lengths lies along the torso, and its elbow hangs: the lowest of
+    the 12). Bone lengths are exactly the template's (or ``bone_lengths``).
     ``left_axis`` (3,), e.g. :attr:`jaxskel.match.Labels.left_axis`: the subject's left from the
     legs' hinges; when given (non-zero) the torso's left-right axis follows it instead of the
     hands' and feet's differences, which a walking stride turns.

@@ -372,9 +372,10 @@ def test_builtin_asf_template_fits_its_own_poses():
 
 
 def _merged_arms_graph(pose, step=0.03):
-    """The graph scooping gives for a body whose arms hang against the torso, merged with it in
-    the hull: the trunk chain head -> pelvis, the legs, and per arm only a stub from the trunk at
-    the pelvis to the hand. Returns the padded graph and the seven labels (at the true joints)."""
+    """The graph scooping gives for a body whose arms lie against the torso, merged with it in
+    the hull: the trunk chain head -> pelvis, the legs, and per arm only a stub from the trunk node
+    nearest the hand to the hand. Returns the padded graph and the seven labels (at the true
+    joints)."""
     J = skeleton.JOINT_INDEX
     pos, par = [pose[J["Head"]]], [-1]
 
@@ -391,7 +392,9 @@ def _merged_arms_graph(pose, step=0.03):
     for s in "LR":
         knee = chain(chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hip" + s]]), pose[J["Hip" + s]], pose[J["Knee" + s]])
         nodes["Foot" + s] = chain(knee, pose[J["Knee" + s]], pose[J["Foot" + s]])
-        nodes["Hand" + s] = chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hand" + s]])
+        trunk = np.arange(nodes["Pelvis"] + 1)  # the head-to-pelvis chain comes first
+        near = trunk[np.argmin(np.linalg.norm(np.array(pos)[trunk] - pose[J["Hand" + s]], axis=1))]
+        nodes["Hand" + s] = chain(int(near), pos[near], pose[J["Hand" + s]])
     graph = SkeletalGraph(np.array(pos), np.array(par), np.full(len(pos), 0.05)).to_padded(128)
     return graph, np.array([pos[nodes[j]] for j in skeleton.LABELLED_JOINTS], np.float32)
 
@@ -420,6 +423,39 @@ def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     # end within 1 cm of the torso's axis (x = 0), 27 cm from the truth.
     folded = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=fit.FitParams(free_arm_length=0.0)).joints)
     assert np.all(np.abs(folded[elbows, 0]) < 0.01) and np.all(joint_errors(folded[elbows], pose[elbows]) > 0.2)
+
+
+def test_an_arm_along_the_torso_starts_with_its_elbow_hanging():
+    J = skeleton.JOINT_INDEX
+    pose = np.asarray(TEMPLATE.rest_positions, np.float64).copy()
+    # fists raised in front of the chest, as in a guard: bent arms whose elbows hang
+    for s, x in (("L", 0.12), ("R", -0.12)):
+        pose[J["Hand" + s]] = (x, -0.25, 1.30)
+    graph, labelled = _merged_arms_graph(pose)
+    init = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, graph))
+    lengths = dict(zip(BONES, TEMPLATE.bone_lengths))
+    for s in "LR":
+        shoulder, hand = init[J["Shoulder" + s]], init[J["Hand" + s]]
+        l1, l2 = lengths[(J["Shoulder" + s], J["Elbow" + s])], lengths[(J["Elbow" + s], J["Hand" + s])]
+        # the elbow lies on a circle about the shoulder-hand axis; its lowest point
+        d = np.linalg.norm(hand - shoulder)
+        n = (hand - shoulder) / d
+        a = (l1 * l1 - l2 * l2 + d * d) / (2 * d)
+        h = np.sqrt(l1 * l1 - a * a)
+        lowest = shoulder[2] + a * n[2] - h * np.sqrt(1 - n[2] ** 2)
+        # 12 bends 30 degrees apart around the axis: the lowest is within 15 degrees of the bottom
+        assert init[J["Elbow" + s], 2] <= lowest + h * (1 - np.cos(np.radians(15))) + 1e-3
+    # Where the graph has the whole arm, its bend comes from the graph: the true elbows here are
+    # held out sideways at shoulder height, far from the lowest bend
+    raised = pose.copy()
+    for s, sign in (("L", 1), ("R", -1)):
+        l1, l2 = lengths[(J["Shoulder" + s], J["Elbow" + s])], lengths[(J["Elbow" + s], J["Hand" + s])]
+        out, forward = np.array([sign * 0.9, -0.4, -0.15]), np.array([-sign * 0.3, -0.9, 0.3])
+        raised[J["Elbow" + s]] = raised[J["Shoulder" + s]] + l1 * out / np.linalg.norm(out)
+        raised[J["Hand" + s]] = raised[J["Elbow" + s]] + l2 * forward / np.linalg.norm(forward)
+    whole = fit.sample_graph_from_joints(raised)
+    init = np.asarray(fit.init_joints_from_labels(whole.labelled, TEMPLATE, whole.graph))
+    assert np.all(joint_errors(init[[J["ElbowL"], J["ElbowR"]]], raised[[J["ElbowL"], J["ElbowR"]]]) < 0.05)
 
 
 def test_branch_edges_follow_the_tree_paths_between_labels():
