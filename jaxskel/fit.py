@@ -120,6 +120,10 @@ class FitParams(eqx.Module):
       median errors 168 / 100 -> 83 / 68 mm, shoulders' 69 / 63 -> 45 / 46 mm, all joints within
       100 mm in 25.4 -> 37.2 % of frames (0.7: 32.9 %; 0.8-0.9: 36.7-37.3 %; on the frames between,
       25.2 -> 36.4-37.8 %). 0: every bone drawn to its whole branch, as before.
+    - ``elbow_hold_weight`` (0.3, a multiple of ``bone_weight``): pull of the elbow of an arm drawn
+      to no edge towards its initial position (where the initialisation hangs it). Without it the
+      elbow's turn about the shoulder-hand axis is a flat direction of the loss, and the solver ran
+      out of steps in 46 of those 977 frames (1 with 0.1-1.0, at the same errors).
     - ``rtol`` (3e-2), ``atol`` (3e-3 m): optimistix's termination tolerances (on the parameters
       and on the residuals). On real graphs Gauss-Newton converges only linearly (large residuals
       remain: arms without graph edges, the girdle prior), and the last steps creep along flat
@@ -151,6 +155,7 @@ class FitParams(eqx.Module):
     huber_delta: Real[ArrayLike, ""] = 0.05
     girdle_prior_weight: Real[ArrayLike, ""] = 0.0
     free_arm_length: Real[ArrayLike, ""] = FREE_ARM_LENGTH
+    elbow_hold_weight: Real[ArrayLike, ""] = 0.3
     rtol: Real[ArrayLike, ""] = 3e-2
     atol: Real[ArrayLike, ""] = 3e-3
     samples_per_bone: int = eqx.field(static=True, default=3)
@@ -397,6 +402,8 @@ class _Args(NamedTuple):
     chart: tuple  # (u, t, s), each (3, B): the bones' initial directions and their tangent planes
     girdle_offsets: Array  # (4, 3) initial offsets of the girdle joints from their anchors
     girdle_weight: Array
+    elbow_hold: Array  # (2, 3) the initial elbows
+    elbow_w: Array  # (2,) their pull: on an arm that is drawn to no edge, else 0
 
 
 def _bone_residual_plain(samples, cand_a, cand_ab, cand_inv, cand_valid, bone_w, delta):
@@ -471,7 +478,8 @@ def _residual_parts(y, args: _Args, n_samples: int):
     label_res = label_vec * (g * args.label_w)[None]
     joints = pts[:, n_bone + N_LABELS:].T
     girdle_res = args.girdle_weight * (joints[_GIRDLE_JOINT] - joints[_GIRDLE_ANCHOR] - args.girdle_offsets)
-    return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1))
+    elbow_res = args.elbow_w[:, None] * (joints[_ELBOWS] - args.elbow_hold)
+    return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1), elbow_res.reshape(-1))
 
 
 def _make_solver(params: FitParams):
@@ -517,6 +525,9 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
         bone_w = jnp.where(jnp.asarray(_ARM_BONES) & ~free, 0.0, bone_w).astype(dtype)
     else:
         allowed = jnp.broadcast_to(valid[None, :], (N_BONES, seg_a.shape[0]))
+        free = jnp.ones(N_BONES, bool)
+    elbow_w = jnp.where(free[_ELBOW_BONES], 0.0,
+                        params.elbow_hold_weight * params.bone_weight * _RESIDUAL_SCALE * jnp.any(valid)).astype(dtype)
     cand, cand_valid = _candidate_edges(init_joints, seg_a, allowed, n_cand)
     cand_a = seg_a.T[:, cand]  # (3, B, C)
     cand_ab = seg_b.T[:, cand] - cand_a
@@ -525,7 +536,8 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
                  jnp.asarray(params.huber_delta, dtype),
                  jax.lax.stop_gradient(_chart(init_joints)),
                  jax.lax.stop_gradient(init_joints[_GIRDLE_JOINT] - init_joints[_GIRDLE_ANCHOR]),
-                 jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype))
+                 jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype),
+                 jax.lax.stop_gradient(init_joints[_ELBOWS]), elbow_w)
     y0 = jnp.concatenate([init_joints[_PELVIS], jnp.zeros(2 * N_BONES, dtype)])
     return args, y0
 

@@ -416,7 +416,9 @@ def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     args, _ = fit._prepare_args(whole.graph, lengths, pose, jnp.asarray(whole.labelled), mask, fit.FitParams())
     assert np.all(np.asarray(args.bone_w) > 0)
     # The labels, the bone lengths and the initialisation then hold the arms at the sides.
-    joints = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled).joints)
+    res = fit.fit_skeleton(graph, TEMPLATE, init, labelled)
+    joints = np.asarray(res.joints)
+    assert int(res.result) == 0  # the elbows' hold keeps the solve well posed
     assert np.all(joint_errors(joints[elbows], pose[elbows]) < 0.02)
     assert np.all(joint_errors(joints[shoulders], pose[shoulders]) < 0.02)
     # Drawn to their whole branch (free_arm_length=0), the arms fold onto the spine: the elbows
