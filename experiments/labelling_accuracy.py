@@ -2,10 +2,11 @@
 
 Every ``--step``-th frame (frames 0, step, 2 step, ...; ``--offset K`` starts at frame K) of each
 Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match
-(and :func:`jaxskel.pipeline.place_head`) exactly as :class:`jaxskel.pipeline.PoseEstimator` chains them (the sequence's 10-camera ring rig of
-:func:`jaxskel.batch.sequence_rig`, the pipeline's default carve, scoop and prune parameters, the
-subject's ASF template, ``template_descriptors(template)``); the fit is not run. The labels are
-then scored against the mocap joints.
+(and :func:`jaxskel.pipeline.place_head`) exactly as :class:`jaxskel.pipeline.PoseEstimator`
+chains them (the sequence's 10-camera ring rig of :func:`jaxskel.batch.sequence_rig`, the
+pipeline's default carve, scoop and prune parameters, the subject's ASF template,
+``template_descriptors(template)``); the fit is not run. The labels are then scored against the
+mocap joints.
 
 Definitions
 -----------
@@ -21,9 +22,9 @@ Definitions
   other hand counts as right. A frame is correct when all five are right in this sense.
 - **Reachable**: the frame's pruned graph (its head node at the crown where the method labelled
   the head away from the root, :func:`jaxskel.pipeline.place_head`) has, for each of the five
-  joints, some end node within 0.10 m of it. Only these frames can be labelled correctly (the labelling chooses among end nodes,
-  it cannot create one); the share of reachable frames measures the graph, the accuracy among them
-  the labelling.
+  joints, some end node within 0.10 m of it. Only these frames can be labelled correctly (the
+  labelling chooses among end nodes, it cannot create one); the share of reachable frames
+  measures the graph, the accuracy among them the labelling.
 - A frame whose carve is empty has no labels: it is wrong and not reachable.
 - Also reported: how far eq. 6's neck and pelvis nodes lie from the mocap Neck (base of the
   neck) and Pelvis (the root) in the frames whose five end joints are right, and in how many

@@ -312,17 +312,30 @@ def _root_paths(parent, mask, nodes):
     return (jnp.right_shift(rows, (idx % 32)[None, :]) & 1).astype(bool) & mask[None, :]
 
 
+def _label_paths(graph: PaddedGraph, labels):
+    """(7, M) bool: the nodes on the path from each label's node (the node nearest the label) up
+    to the root."""
+    pos = jnp.asarray(graph.positions)
+    mask = jnp.asarray(graph.mask)
+    d2 = sum((labels[:, k][:, None] - pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
+    nodes = _argmin_last(jnp.where(mask[None, :], d2, jnp.inf))
+    return _root_paths(jnp.asarray(graph.parent), mask, nodes)
+
+
+def _edge_lengths(graph: PaddedGraph):
+    """(M,) length of each edge (node i to its parent); 0 for the root and padding."""
+    a, b, valid = _graph_segments(graph)
+    return _norm3(b - a) * valid
+
+
 def _branch_edges(graph: PaddedGraph, labels, label_mask, arms_off_trunk=False):
     """(B, M) bool: the edges each bone may be attracted to: those on the graph path between the
     labelled nodes of its branch (:data:`_BONE_BRANCH`; each label snapped to its nearest node).
     Every valid edge when a label is missing or the path is empty. ``arms_off_trunk`` (a bool,
     traced or not): the upper arms' and forearms' paths less the trunk's (head to pelvis), where
     that leaves any edge."""
-    pos = jnp.asarray(graph.positions)
     mask = jnp.asarray(graph.mask)
-    d2 = sum((labels[:, k][:, None] - pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
-    nodes = _argmin_last(jnp.where(mask[None, :], d2, jnp.inf))
-    on_path = _root_paths(jnp.asarray(graph.parent), mask, nodes)  # (7, M)
+    on_path = _label_paths(graph, labels)
     a, b = _BONE_BRANCH[:, 0], _BONE_BRANCH[:, 1]
     path = on_path[a] ^ on_path[b]  # edge (i, parent i) is on the path between the two nodes
     trunk = on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]
@@ -519,9 +532,8 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
         allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask, params.free_arm_length > 0)
         # An arm whose path off the trunk is shorter than ``free_arm_length`` arm lengths lies along
         # the torso: only the labels, the bone lengths and the girdle prior place it.
-        seg_len = jnp.sqrt(jnp.sum((seg_b - seg_a) ** 2, axis=1)) * valid
         arm_len = lengths[_ARM_OF_BONE[:, 0]] + lengths[_ARM_OF_BONE[:, 1]]
-        free = (allowed.astype(dtype) @ seg_len) >= params.free_arm_length * arm_len
+        free = (allowed.astype(dtype) @ _edge_lengths(graph).astype(dtype)) >= params.free_arm_length * arm_len
         bone_w = jnp.where(jnp.asarray(_ARM_BONES) & ~free, 0.0, bone_w).astype(dtype)
     else:
         allowed = jnp.broadcast_to(valid[None, :], (N_BONES, seg_a.shape[0]))
@@ -732,9 +744,7 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
     # torso otherwise picks the bend that lays it on the spine. Every 20th Table 1 frame, after
     # the fit: elbows 83 / 68 -> 81 / 66 mm, all joints within 100 mm 37.2 -> 38.3 % (frames
     # between: 37.6 -> 38.4 %).
-    graph_pos = jnp.asarray(graph.positions, dtype)
-    label_d2 = sum((lab[:, k][:, None] - graph_pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
-    on_path = _root_paths(jnp.asarray(graph.parent), valid, _argmin_last(jnp.where(valid[None, :], label_d2, jnp.inf)))
+    on_path = _label_paths(graph, lab)
     trunk = (on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]) & mask[_TRUNK[0]] & mask[_TRUNK[1]]
     arm_nodes = jnp.where(trunk[:, None], 1e3, nodes)
 
@@ -763,12 +773,10 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
     # An arm whose branch off the trunk is shorter than _BEND_ARM_LENGTH arm lengths lies along
     # the torso, and its branch says nothing of the bend: its elbow hangs, the lowest of the bends.
     # (The fit draws an arm to its branch only from FitParams.free_arm_length, 0.85, up.)
-    edge_len = jnp.where(valid & (jnp.asarray(graph.parent) >= 0),
-                         _norm3(graph_pos - graph_pos[jnp.clip(jnp.asarray(graph.parent), 0, None)]), 0.0)
     arm_paths = (on_path[_TRUNK[0]][None, :] ^ on_path[_HAND_LABELS]) & ~trunk[None, :]  # (2, M)
     arm_lengths = lengths[_ARM_OF_BONE[_ELBOW_BONES, 0]] + lengths[_ARM_OF_BONE[_ELBOW_BONES, 1]]
     known = mask[_TRUNK[0]] & mask[_TRUNK[1]] & mask[_HAND_LABELS]
-    bend_from_graph = ~known | (arm_paths.astype(dtype) @ edge_len >= _BEND_ARM_LENGTH * arm_lengths)
+    bend_from_graph = ~known | (arm_paths.astype(dtype) @ _edge_lengths(graph).astype(dtype) >= _BEND_ARM_LENGTH * arm_lengths)
 
     def labels_axis():
         """The torso keeps the labels' left-right axis; the graph picks each limb's bend only (an

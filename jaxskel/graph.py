@@ -367,9 +367,8 @@ def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
         return gaps
     first, second = contacts[keep, 0], contacts[keep, 1]
     # tree path lengths through the lowest common ancestor, the deepest node both paths to the root share
-    has_parent = graph.parent >= 0
     step = np.zeros(n)
-    step[has_parent] = np.linalg.norm(graph.positions[has_parent] - graph.positions[graph.parent[has_parent]], axis=1)
+    step[graph.edges()[:, 0]] = graph.edge_lengths()
     anc, dist = _ancestors_and_depths(graph.parent, step)
     common = np.where(anc[first] & anc[second], dist, -np.inf).max(axis=1)
     np.maximum.at(gaps, slot[first], dist[first] + dist[second] - 2.0 * common)

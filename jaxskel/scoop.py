@@ -585,19 +585,27 @@ def _crown(cl_parent, pos, count, block_node, vb, xyz, reach):
     v = [c[pick] - a for c, a in zip(xyz, anchor)]
     from_seed = sum((c - (s - a)) ** 2 for c, s, a in zip(v, seed, anchor))
     near = from_seed <= reach * reach
-    v = [c[near] for c in v]
-    d = np.sqrt(sum(c * c for c in v))
-    cap = d >= d.max() - 1.0
-    toward = np.array([c[cap].mean() for c in v])
-    length = float(np.linalg.norm(toward))
-    if length == 0.0:  # a blob no larger than a voxel around the anchor: no direction to go
+    apex = _cap_apex([c[near] for c in v])
+    if apex is None:  # a blob no larger than a voxel around the anchor: no direction to go
         return seed, []
     merged = []
     for k in way[1:-1]:
         if len(children[k]) != 1:
             break
         merged.append(k)
-    return anchor + d.max() * toward / length, merged
+    return anchor + apex, merged
+
+
+def _cap_apex(v):
+    """The apex of the cap of voxels within one voxel of the farthest from an anchor, relative to
+    it (voxel units): the point in the cap's mean direction as far as its farthest voxel (the cap's
+    centroid would lie a voxel inside the surface). ``v``: the voxels' offsets from the anchor, one
+    1-D array per axis. None when the cap has no direction (a blob no larger than a voxel)."""
+    d = np.sqrt(sum(c * c for c in v))
+    cap = d >= d.max() - 1.0
+    toward = np.array([c[cap].mean() for c in v])
+    length = float(np.linalg.norm(toward))
+    return None if length == 0.0 else d.max() * toward / length
 
 
 def head_crown(graph: SkeletalGraph, node: int, grid: GridSpec, reach: float = 0.16) -> Float[np.ndarray, "3"]:
@@ -634,15 +642,8 @@ def head_crown(graph: SkeletalGraph, node: int, grid: GridSpec, reach: float = 0
     columns = [graph.voxels[:, i].astype(np.float64) for i in range(3)]
     near = sum((c - a) ** 2 for c, a in zip(columns, at)) <= (reach / vs) ** 2
     v = [c[near] - a for c, a in zip(columns, zero)]
-    if v[0].size == 0:
-        return here
-    d = np.sqrt(sum(c * c for c in v))
-    cap = d >= d.max() - 1.0
-    toward = np.array([c[cap].mean() for c in v])
-    length = float(np.linalg.norm(toward))
-    if length == 0.0:
-        return here
-    return anchor + d.max() * vs * toward / length
+    apex = _cap_apex(v) if v[0].size else None
+    return here if apex is None else anchor + vs * apex
 
 
 def _walk(fparent, fdepth, fcount, fthick, min_voxels):
