@@ -620,6 +620,18 @@ _LABEL_OF_JOINT = {j: i for i, j in enumerate(_LABEL_JOINT.tolist())}
 # the fit: all joints within 100 mm 38.3 % -> 47.4 % at 0.85, 50.4 % at 0.7, 48.8 % at 0.6,
 # 45.1 % at 0.5 (frames between: 38.4 % -> 46.4 % at 0.85, 49.5 % at 0.7).
 _BEND_ARM_LENGTH = 0.7
+# Such an arm's elbow is the one, of _N_HANG_BENDS bends, of least height plus its depth's
+# distance from _ELBOW_DEPTH in the hull, where the hull is the union of the graph's scoop balls
+# (node position, scoop radius) and depth is how far inside a ball a point lies. Why: the lowest
+# bend of an arm hanging against the torso lies inside the torso (measured on every 20th Table 1
+# frame: such elbows 9.0 cm deep, median, the mocap elbows 4.9 cm), 4.6 cm inwards of the mocap
+# elbow; the elbow joint is one arm's thickness inside the body's outline. All joints within
+# 100 mm 50.4 -> 58.2 % (frames between, not used to choose: 50.1 -> 57.1 %), elbows 65 / 58 ->
+# 57 / 52 mm; 36 bends by height alone: 52.1 % (50.7 %). Depths 0.04-0.06 m and weights 0.5-2
+# of the depth term all gave 57.6-58.5 %.
+_ELBOW_DEPTH = 0.05
+_ELBOW_DEPTH_WEIGHT = 1.0
+_N_HANG_BENDS = 36
 _ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
 _ELBOW_BONES = np.array([_BONE_TO["ElbowL"], _BONE_TO["ElbowR"]])
 _HAND_LABELS = np.array([LABELLED_JOINTS.index("HandL"), LABELLED_JOINTS.index("HandR")])
@@ -763,15 +775,24 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
 
     limb_bones = np.array([b for pair in _LIMB_BONES for b in pair])
 
-    def limb_costs_and_elbows(lat, bend):  # (4,): the limbs' bones only; (2,): the elbows' heights
-        joints = pose_for(lat, jnp.full(len(_LIMBS), bend))
-        bc = bone_costs(joints, limb_bones)
-        return bc[0::2] + bc[1::2], joints[_ELBOWS, 2]
+    def limb_costs(lat, bend):  # (4,): the limbs' bones only
+        bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)), limb_bones)
+        return bc[0::2] + bc[1::2]
+
+    radius = jnp.where(valid, jnp.asarray(graph.radius, dtype), -1e3)
+
+    def hanging_costs(lat, bend):  # (2,): each elbow's height plus its depth's distance from _ELBOW_DEPTH
+        elbows = pose_for(lat, jnp.full(len(_LIMBS), bend))[_ELBOWS] - anchor[None, :]
+        dist = jnp.sqrt(sum((elbows[:, k][:, None] - nodes[:, k][None, :]) ** 2 for k in range(3)))  # (2, M)
+        depth = jnp.max(radius[None, :] - dist, axis=1)
+        return elbows[:, 2] + _ELBOW_DEPTH_WEIGHT * jnp.abs(depth - _ELBOW_DEPTH)
 
     fine = jnp.arange(_N_BENDS, dtype=dtype) * (2 * np.pi / _N_BENDS)
+    hang_bends = jnp.arange(_N_HANG_BENDS, dtype=dtype) * (2 * np.pi / _N_HANG_BENDS)
 
     # An arm whose branch off the trunk is shorter than _BEND_ARM_LENGTH arm lengths lies along
-    # the torso, and its branch says nothing of the bend: its elbow hangs, the lowest of the bends.
+    # the torso, and its branch says nothing of the bend: its elbow hangs at the side of the hull
+    # (_ELBOW_DEPTH).
     # (The fit draws an arm to its branch only from FitParams.free_arm_length, 0.85, up.)
     arm_paths = (on_path[_TRUNK[0]][None, :] ^ on_path[_HAND_LABELS]) & ~trunk[None, :]  # (2, M)
     arm_lengths = lengths[_ARM_OF_BONE[_ELBOW_BONES, 0]] + lengths[_ARM_OF_BONE[_ELBOW_BONES, 1]]
@@ -781,9 +802,8 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
     def labels_axis():
         """The torso keeps the labels' left-right axis; the graph picks each limb's bend only (an
         arm along the torso hangs its elbow)."""
-        limbs, elbow_heights = jax.vmap(lambda bd: limb_costs_and_elbows(lat0, bd))(fine)
-        bends = fine[jnp.argmin(limbs, axis=0)]
-        hanging = fine[jnp.argmin(elbow_heights, axis=0)]
+        bends = fine[jnp.argmin(jax.vmap(lambda bd: limb_costs(lat0, bd))(fine), axis=0)]
+        hanging = hang_bends[jnp.argmin(jax.vmap(lambda bd: hanging_costs(lat0, bd))(hang_bends), axis=0)]
         return lat0, bends.at[:2].set(jnp.where(bend_from_graph, bends[:2], hanging))
 
     def searched_axis():

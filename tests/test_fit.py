@@ -371,11 +371,11 @@ def test_builtin_asf_template_fits_its_own_poses():
     assert joint_errors(res.joints, pose).max() < POSE_TOL
 
 
-def _merged_arms_graph(pose, step=0.03):
+def _merged_arms_graph(pose, step=0.03, trunk_radius=0.05):
     """The graph scooping gives for a body whose arms lie against the torso, merged with it in
-    the hull: the trunk chain head -> pelvis, the legs, and per arm only a stub from the trunk node
-    nearest the hand to the hand. Returns the padded graph and the seven labels (at the true
-    joints)."""
+    the hull: the trunk chain head -> pelvis (scoop radius ``trunk_radius``), the legs, and per arm
+    only a stub from the trunk node nearest the hand to the hand (radius 0.05 m). Returns the
+    padded graph and the seven labels (at the true joints)."""
     J = skeleton.JOINT_INDEX
     pos, par = [pose[J["Head"]]], [-1]
 
@@ -395,7 +395,9 @@ def _merged_arms_graph(pose, step=0.03):
         trunk = np.arange(nodes["Pelvis"] + 1)  # the head-to-pelvis chain comes first
         near = trunk[np.argmin(np.linalg.norm(np.array(pos)[trunk] - pose[J["Hand" + s]], axis=1))]
         nodes["Hand" + s] = chain(int(near), pos[near], pose[J["Hand" + s]])
-    graph = SkeletalGraph(np.array(pos), np.array(par), np.full(len(pos), 0.05)).to_padded(128)
+    radius = np.full(len(pos), 0.05)
+    radius[:nodes["Pelvis"] + 1] = trunk_radius
+    graph = SkeletalGraph(np.array(pos), np.array(par), radius).to_padded(128)
     return graph, np.array([pos[nodes[j]] for j in skeleton.LABELLED_JOINTS], np.float32)
 
 
@@ -427,26 +429,45 @@ def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     assert np.all(np.abs(folded[elbows, 0]) < 0.01) and np.all(joint_errors(folded[elbows], pose[elbows]) > 0.2)
 
 
-def test_an_arm_along_the_torso_starts_with_its_elbow_hanging():
+@pytest.mark.parametrize("trunk_radius", [0.12, 0.28])
+def test_an_arm_along_the_torso_starts_with_its_elbow_at_the_side_of_the_hull(trunk_radius):
     J = skeleton.JOINT_INDEX
     pose = np.asarray(TEMPLATE.rest_positions, np.float64).copy()
-    # fists raised in front of the chest, as in a guard: bent arms whose elbows hang
+    # fists raised in front of the chest, as in a guard, the arms merged with the torso in the hull:
+    # their bends are not in the graph. Scoop radius 0.12 m: a slim torso; 0.28 m: the chest blob
+    # that tucked arms make.
     for s, x in (("L", 0.12), ("R", -0.12)):
         pose[J["Hand" + s]] = (x, -0.25, 1.30)
-    graph, labelled = _merged_arms_graph(pose)
+    graph, labelled = _merged_arms_graph(pose, trunk_radius=trunk_radius)
     init = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, graph))
     lengths = dict(zip(BONES, TEMPLATE.bone_lengths))
-    for s in "LR":
-        shoulder, hand = init[J["Shoulder" + s]], init[J["Hand" + s]]
+    nodes, radius = np.asarray(graph.positions)[np.asarray(graph.mask)], np.asarray(graph.radius)[np.asarray(graph.mask)]
+
+    def depth(p):  # how far p lies inside the union of the scoop balls
+        return np.max(radius - np.linalg.norm(nodes - p, axis=1))
+
+    for s, side in (("L", 1.0), ("R", -1.0)):
+        shoulder, hand, elbow = init[J["Shoulder" + s]], init[J["Hand" + s]], init[J["Elbow" + s]]
         l1, l2 = lengths[(J["Shoulder" + s], J["Elbow" + s])], lengths[(J["Elbow" + s], J["Hand" + s])]
-        # the elbow lies on a circle about the shoulder-hand axis; its lowest point
+        assert abs(np.linalg.norm(elbow - shoulder) - l1) < 1e-3 and abs(np.linalg.norm(hand - elbow) - l2) < 1e-3
+        # the elbow lies on a circle about the shoulder-hand axis: 720 points of it
         d = np.linalg.norm(hand - shoulder)
         n = (hand - shoulder) / d
         a = (l1 * l1 - l2 * l2 + d * d) / (2 * d)
         h = np.sqrt(l1 * l1 - a * a)
-        lowest = shoulder[2] + a * n[2] - h * np.sqrt(1 - n[2] ** 2)
-        # 12 bends 30 degrees apart around the axis: the lowest is within 15 degrees of the bottom
-        assert init[J["Elbow" + s], 2] <= lowest + h * (1 - np.cos(np.radians(15))) + 1e-3
+        u = np.cross(n, [0.0, 0.0, 1.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        circle = [shoulder + a * n + h * (np.cos(t) * u + np.sin(t) * v) for t in np.linspace(0, 2 * np.pi, 720)]
+        lowest = min(circle, key=lambda p: p[2])
+        if trunk_radius > 0.2:  # the lowest bend lies deep in the blob; the elbow is outwards of it
+            assert depth(lowest) > 0.09 and side * (elbow[0] - lowest[0]) > 0.02
+        else:  # the lowest bend lies outside the hull; the elbow is inside it
+            assert depth(lowest) < 0 and depth(elbow) > 0.01
+        # the circle's point of least height plus distance of its depth from 5 cm: 36 bends 10
+        # degrees apart (4 cm of arc) find it within 3 cm
+        best = min(circle, key=lambda p: p[2] + abs(depth(p) - fit._ELBOW_DEPTH))
+        assert np.linalg.norm(elbow - best) < 0.03
     # Where the graph has the whole arm, its bend comes from the graph: the true elbows here are
     # held out sideways at shoulder height, far from the lowest bend
     raised = pose.copy()
