@@ -127,7 +127,8 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int):
 
 def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
-    ``init``, ``labelled``, ``mask``, ``left_axis``, mocap ``truth``), for frames labelled ``ok``."""
+    ``init``, ``labelled``, ``mask``, ``left_axis``, ``shoulder_axis``, mocap ``truth``), for frames
+    labelled ``ok``."""
     import importlib.util
 
     from jaxskel import datasets, match, mocap, pipeline, skeleton
@@ -156,10 +157,11 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
             labels = match.label_graph(padded, descriptors, options.match, root_fill=scooped.root_fill)
             if labels.status != "ok":
                 continue
-            labelled, mask, init = pipeline.fit_inputs(padded, labels, template)
+            chest = pipeline.labels_chest_axis(graph, labels, grid)
+            labelled, mask, init = pipeline.fit_inputs(padded, labels, template, shoulder_axis=chest)
             out.append({"name": f"{seq}@{f}", "graph": padded, "template": template, "init": init,
                         "labelled": jnp.asarray(labelled), "mask": jnp.asarray(mask),
-                        "left_axis": labels.left_axis.astype(np.float32), "truth": truth[f]})
+                        "left_axis": labels.left_axis.astype(np.float32), "shoulder_axis": chest, "truth": truth[f]})
     return out
 
 
@@ -176,7 +178,8 @@ def run_cmu(quick: bool = False) -> dict:
 
     def init_frame(i):
         f = frames[i]
-        return fit.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"])
+        return fit.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"],
+                                           shoulder_axis=f["shoulder_axis"])
 
     ms = _frames_ms({"fit": fit_frame, "init": init_frame}, len(frames), 3 if quick else 5)
     results = [fit_frame(i) for i in range(len(frames))]

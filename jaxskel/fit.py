@@ -635,6 +635,8 @@ _N_HANG_BENDS = 36
 _ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
 _ELBOW_BONES = np.array([_BONE_TO["ElbowL"], _BONE_TO["ElbowR"]])
 _HAND_LABELS = np.array([LABELLED_JOINTS.index("HandL"), LABELLED_JOINTS.index("HandR")])
+_SHOULDER_JOINTS = np.array([JOINT_INDEX["ShoulderL"], JOINT_INDEX["ShoulderR"]])
+_SHOULDER_BONES = np.array([_BONE_TO["ShoulderL"], _BONE_TO["ShoulderR"]])
 _LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
 _TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
 # The search: 12 bends per limb; with neither the legs' left axis nor all four limb labels, first
@@ -659,7 +661,7 @@ def _nearest_node_d2(points, nodes):
     return jnp.min(d2, axis=1)
 
 
-def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None):
+def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None, shoulder_axis=None):
     dtype = jnp.float32
     rest = jnp.asarray(rest, dtype)
     lengths = jnp.asarray(lengths, dtype)
@@ -702,13 +704,26 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
         left_axis = jnp.asarray(left_axis, dtype)
         hinged = jnp.linalg.norm(left_axis) > 0.5
         lat0 = jnp.where(hinged, _orthogonal_unit(left_axis, up, lat0), lat0)
+    # The shoulders' own left-right axis (the chest's, :func:`jaxskel.pipeline.chest_axis`): the
+    # upper body turns against the hips (a boxer's guard, a throw), and the legs' hinges turn with
+    # the feet's stance. Its sign comes from the torso's.
+    has_shoulder_axis = jnp.zeros((), bool)
+    if shoulder_axis is not None:
+        shoulder_axis = jnp.asarray(shoulder_axis, dtype)
+        has_shoulder_axis = jnp.linalg.norm(shoulder_axis) > 0.5
+
+    def frame_rotation(lat):  # the rest pose's (up, lateral, forward) frame to the subject's
+        return jnp.stack([up, lat, jnp.cross(up, lat)], axis=1) @ jnp.stack([up_r, lat_r, fwd_r], axis=0)
 
     def pose_for(lat, bends):
         """Joints for a torso facing ``lat`` (left) and each limb's bend turned by ``bends`` (4,) rad
         about its root-to-end axis from the template's bend."""
         fwd = jnp.cross(up, lat)
-        rot = jnp.stack([up, lat, fwd], axis=1) @ jnp.stack([up_r, lat_r, fwd_r], axis=0)
-        rest_dir = (rest[_BONE_CHILD] - rest[_BONE_PARENT]) @ rot.T  # rest directions, turned
+        rest_dir = (rest[_BONE_CHILD] - rest[_BONE_PARENT]) @ frame_rotation(lat).T  # rest directions, turned
+        lat_s = _orthogonal_unit(jnp.where(has_shoulder_axis, shoulder_axis, lat), up, lat)
+        lat_s = jnp.where(jnp.dot(lat_s, lat) < 0, -lat_s, lat_s)
+        girdle = (rest[_SHOULDER_JOINTS] - rest[JOINT_INDEX["Neck"]][None, :]) @ frame_rotation(lat_s).T
+        rest_dir = rest_dir.at[_SHOULDER_BONES].set(girdle)
         rest_dir = rest_dir / jnp.maximum(jnp.linalg.norm(rest_dir, axis=-1, keepdims=True), 1e-9)
         joints = [None] * N_JOINTS
         joints[_PELVIS] = anchor
@@ -840,13 +855,13 @@ def _rotate_about(v, axis, angle):
 
 
 @jax.jit
-def _init_jit(labelled, label_mask, rest, lengths, left_axis):
-    return _init_one(labelled, label_mask, rest, lengths, None, left_axis)
+def _init_jit(labelled, label_mask, rest, lengths, left_axis, shoulder_axis):
+    return _init_one(labelled, label_mask, rest, lengths, None, left_axis, shoulder_axis)
 
 
 @jax.jit
-def _init_graph_jit(labelled, label_mask, rest, lengths, graph, left_axis):
-    return _init_one(labelled, label_mask, rest, lengths, graph, left_axis)
+def _init_graph_jit(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis):
+    return _init_one(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis)
 
 
 # --------------------------------------------------------------------------------------------
@@ -908,15 +923,17 @@ def _check_graph(graph, lead: int = 0, name: str = "graph"):
             raise InputError(f"{name}.{field}: expected shape {tuple(pos.shape[:-1])}, got {describe_array(arr)}")
 
 
-def _init_inputs(labelled, label_mask, template, left_axis):
-    """The initialisation's checked inputs: labelled (7, 3), mask (7,), the template's rest pose and
-    the left axis (zeros when not given: the torso then follows the labels)."""
+def _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis=None):
+    """The initialisation's checked inputs: labelled (7, 3), mask (7,), the template's rest pose,
+    the left axis (zeros when not given: the torso then follows the labels) and the shoulders' axis
+    (zeros when not given: the shoulders turn with the torso)."""
     labelled = _check(labelled, (N_LABELS, 3), "labelled")
     mask = _mask_or_default(label_mask)
     if not isinstance(template, Template):
         raise InputError(f"template: expected a Template, got {type(template).__name__}")
     left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
-    return labelled, mask, _template_rest(template), left
+    shoulders = np.zeros(3, np.float32) if shoulder_axis is None else _check(shoulder_axis, (3,), "shoulder_axis")
+    return labelled, mask, _template_rest(template), left, shoulders
 
 
 def init_joints_from_labels(
@@ -927,6 +944,7 @@ def init_joints_from_labels(
     *,
     bone_lengths: Float[ArrayLike, "B"] | None = None,
     left_axis: Float[ArrayLike, "3"] | None = None,
+    shoulder_axis: Float[ArrayLike, "3"] | None = None,
 ) -> Float[Array, "J 3"]:
     """Initial joints (15, 3) m from the seven labelled nodes (paper §3.3).
 
@@ -938,20 +956,23 @@ def init_joints_from_labels(
     template's rest offsets, turned with the torso. Elbows and knees come from two-bone inverse
     kinematics towards the hand and foot nodes: bent as in the template, or, when ``graph`` is
     given, along whichever of 12 bends around the shoulder-hand (hip-foot) axis puts the limb's
-    bones closest to the graph (an arm's: to the nodes off the trunk; an arm whose branch off the
-    trunk is shorter than 0.7 arm lengths lies along the torso, and its elbow hangs: the lowest of
-    the 12). Bone lengths are exactly the template's (or ``bone_lengths``).
+    bones closest to the graph (an arm's: to the nodes off the trunk). An arm whose branch off the
+    trunk is shorter than 0.7 arm lengths lies along the torso, and its elbow hangs at the side of
+    the hull: of 36 bends, the one of least height plus distance of its depth in the union of the
+    graph's scoop balls from 5 cm. Bone lengths are exactly the template's (or ``bone_lengths``).
     ``left_axis`` (3,), e.g. :attr:`jaxskel.match.Labels.left_axis`: the subject's left from the
     legs' hinges; when given (non-zero) the torso's left-right axis follows it instead of the
-    hands' and feet's differences, which a walking stride turns.
+    hands' and feet's differences, which a walking stride turns. ``shoulder_axis`` (3,), e.g.
+    :func:`jaxskel.pipeline.chest_axis`: the shoulders' left-right axis (either sign; the torso's
+    decides), when given (non-zero); else the shoulders turn with the torso.
     Jitted; the template's values are traced.
     """
-    labelled, mask, rest, left = _init_inputs(labelled, label_mask, template, left_axis)
+    labelled, mask, rest, left, shoulders = _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
     lengths = _bone_lengths_of(template if bone_lengths is None else bone_lengths, "bone_lengths")
     if graph is None:
-        return _init_jit(labelled, mask, rest, lengths, left)
+        return _init_jit(labelled, mask, rest, lengths, left, shoulders)
     _check_graph(graph)
-    return _init_graph_jit(labelled, mask, rest, lengths, graph, left)
+    return _init_graph_jit(labelled, mask, rest, lengths, graph, left, shoulders)
 
 
 def fit_skeleton(
@@ -984,8 +1005,8 @@ def fit_skeleton(
 
 
 @jax.jit
-def _fit_from_labels_jit(graph, lengths, rest, labelled, label_mask, left_axis, params):
-    init = _init_one(labelled, label_mask, rest, lengths, graph, left_axis)
+def _fit_from_labels_jit(graph, lengths, rest, labelled, label_mask, left_axis, shoulder_axis, params):
+    init = _init_one(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis)
     return init, _fit_one(graph, lengths, init, labelled, label_mask, params)
 
 
@@ -997,13 +1018,14 @@ def fit_from_labels(
     params: FitParams = FitParams(),
     *,
     left_axis: Float[ArrayLike, "3"] | None = None,
+    shoulder_axis: Float[ArrayLike, "3"] | None = None,
 ) -> tuple[Float[Array, "J 3"], FitResult]:
     """:func:`init_joints_from_labels` (with the graph) then :func:`fit_skeleton`, as one compiled
     call: the pipeline's fit stage. Returns the initial joints and the fit. One dispatch instead
     of two, and the initial pose never leaves the device."""
     _check_graph(graph)
-    labelled, mask, rest, left = _init_inputs(labelled, label_mask, template, left_axis)
-    return _fit_from_labels_jit(graph, _template_lengths(template), rest, labelled, mask, left, params)
+    labelled, mask, rest, left, shoulders = _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
+    return _fit_from_labels_jit(graph, _template_lengths(template), rest, labelled, mask, left, shoulders, params)
 
 
 def _fit_mapped(graphs, lengths, init_joints, labelled, label_mask, params):

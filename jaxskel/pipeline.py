@@ -304,16 +304,17 @@ class PoseEstimator:
             return done(labels.status if status == "ok" else status, labels=labels, graph=graph, scoop_status=scoop_status)
         if status == "ok" and labels.status != "ok":
             status = labels.status
-        joints, code = self._fit(padded, labels)
+        joints, code = self._fit(graph, padded, labels, grid)
         times["fit"] = 1000 * (time.perf_counter() - t_match)
         if status == "ok" and code != 0:
             status = "fit_failed"
         return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scoop_status, fit_result=code)
 
-    def _fit(self, padded: PaddedGraph, labels: match.Labels) -> tuple[np.ndarray, int]:
+    def _fit(self, graph: SkeletalGraph, padded: PaddedGraph, labels: match.Labels, grid: GridSpec) -> tuple[np.ndarray, int]:
         labelled, mask = _labelled(padded, labels)
         _, result = fit.fit_from_labels(padded, self.template, labelled, mask, self.options.fit,
-                                        left_axis=labels.left_axis.astype(np.float32))
+                                        left_axis=labels.left_axis.astype(np.float32),
+                                        shoulder_axis=labels_chest_axis(graph, labels, grid))
         joints, code = jax.device_get((result.joints, result.result))
         return np.asarray(joints, dtype=np.float64), int(code)
 
@@ -335,13 +336,72 @@ def place_head(graph: SkeletalGraph, labels: match.Labels, grid: GridSpec, reach
     return dataclasses.replace(graph, positions=positions)
 
 
-def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template):
+def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template, shoulder_axis=None):
     """What the fit of one frame starts from: the labelled positions (7, 3) (zero where a label is
-    missing), the label mask (7,) and the initial joints (15, 3) from the labels."""
+    missing), the label mask (7,) and the initial joints (15, 3) from the labels (and
+    ``shoulder_axis``, :func:`labels_chest_axis`, when given)."""
     labelled, mask = _labelled(padded, labels)
     init = fit.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
-                                       left_axis=labels.left_axis.astype(np.float32))
+                                       left_axis=labels.left_axis.astype(np.float32), shoulder_axis=shoulder_axis)
     return labelled, mask, init
+
+
+# The chest's cross-section: the hull's voxels 0.05-0.25 m below the neck node and within 0.20 m of
+# it in the ground plane. Measured on every 20th frame of the Table 1 sequences, its long axis
+# lies 3.2 degrees (median; 13.0 at the 90th percentile) from the mocap shoulders' line, the legs'
+# hinges (Labels.left_axis) 7.9 (30.2): in 02_05 5.3 against 15.9 degrees. Slabs of 0.04-0.10 to
+# 0.15-0.30 m and radii of 0.17-0.35 m gave 3.2-4.6 degrees.
+CHEST_SLAB = (0.05, 0.25)
+CHEST_RADIUS = 0.20
+# Fewer voxels than this, or a cross-section whose long axis is less than this many times its
+# short one (both in the variance's terms), give no axis.
+CHEST_MIN_VOXELS = 50
+CHEST_MIN_ELONGATION = 1.5
+
+
+def chest_axis(voxels: Float[np.ndarray, "V 3"], neck: Float[np.ndarray, "3"], slab=CHEST_SLAB,
+               radius: float = CHEST_RADIUS) -> Float[np.ndarray, "3"]:
+    """The chest's left-right axis (3,), either sign, z up: the long axis in the ground plane of
+    the hull's points ``voxels`` (world metres, e.g. voxel centres) that lie ``slab`` metres below
+    ``neck`` and within ``radius`` of it horizontally; zeros where there are fewer than
+    CHEST_MIN_VOXELS of them or their cross-section is nearly round (CHEST_MIN_ELONGATION).
+
+    Why: the fit's shoulders otherwise turn with the torso's axis from the legs' hinges, and the
+    upper body turns against the hips (a boxer's guard, a throw) while a stance turns the feet."""
+    voxels = np.asarray(voxels, np.float64)
+    neck = np.asarray(neck, np.float64)
+    if voxels.ndim != 2 or voxels.shape[1:] != (3,) or neck.shape != (3,):
+        raise InputError(f"chest_axis: expected voxels (V, 3) and neck (3,), got {voxels.shape} and {neck.shape}")
+    # per coordinate, 1-D (NumPy's fastest layout for a few thousand points)
+    x, y, below = voxels[:, 0] - neck[0], voxels[:, 1] - neck[1], neck[2] - voxels[:, 2]
+    near = (below > slab[0]) & (below < slab[1]) & (x * x + y * y < radius * radius)
+    if np.count_nonzero(near) < CHEST_MIN_VOXELS:
+        return np.zeros(3)
+    x, y = x[near], y[near]
+    x, y = x - x.mean(), y - y.mean()
+    sxx, syy, sxy = x @ x, y @ y, x @ y
+    # the 2 x 2 scatter matrix's eigenvalues, and its long axis' angle
+    half_gap = np.hypot(0.5 * (sxx - syy), sxy)
+    long, short = 0.5 * (sxx + syy) + half_gap, 0.5 * (sxx + syy) - half_gap
+    if long < CHEST_MIN_ELONGATION * short:
+        return np.zeros(3)
+    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    return np.array([np.cos(angle), np.sin(angle), 0.0])
+
+
+def labels_chest_axis(graph: SkeletalGraph, labels: match.Labels, grid: GridSpec) -> Float[np.ndarray, "3"]:
+    """:func:`chest_axis` of the graph's voxels below its labelled neck node (float32, for the fit);
+    zeros without a neck label or voxels (e.g. ``SkeletalGraph.from_padded``)."""
+    neck = labels.node("Neck")
+    if neck < 0 or graph.voxels.shape[0] == 0:
+        return np.zeros(3, np.float32)
+    neck = graph.positions[neck]
+    # the slab's layers first, on the integer column: converting every voxel took 0.7 ms a frame
+    origin, size = np.asarray(grid.origin, np.float64), grid.voxel_size
+    z = graph.voxels[:, 2]
+    low, high = (neck[2] - CHEST_SLAB[1] - origin[2]) / size - 1.0, (neck[2] - CHEST_SLAB[0] - origin[2]) / size
+    layers = graph.voxels[(z >= low) & (z <= high)]
+    return chest_axis(origin + (layers + 0.5) * size, neck).astype(np.float32)
 
 
 def _labelled(padded: PaddedGraph, labels: match.Labels):

@@ -508,3 +508,29 @@ def test_branch_edges_follow_the_tree_paths_between_labels():
     allowed = np.asarray(fit._branch_edges(g, jnp.asarray(sg.labelled), jnp.asarray(mask)))
     elbow = [b for b, (_, c) in enumerate(BONES) if JOINTS[c] == "ElbowL"][0]
     np.testing.assert_array_equal(allowed[elbow], np.asarray(g.mask))
+
+
+def test_shoulder_axis_turns_the_shoulders_against_the_hips():
+    J = skeleton.JOINT_INDEX
+    pose = np.asarray(TEMPLATE.rest_positions, np.float64)
+    labelled = pose[[J[j] for j in skeleton.LABELLED_JOINTS]].astype(np.float32)
+    left = np.array([0.0, 1.0, 0.0], np.float32)  # the legs' left: +y
+    turn = np.radians(35.0)
+    chest = np.array([-np.sin(turn), np.cos(turn), 0.0], np.float32)  # +y turned 35 degrees about z
+    base = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left))
+    turned = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=chest))
+
+    def yaw(joints, a, b):
+        v = joints[J[a]] - joints[J[b]]
+        return np.degrees(np.arctan2(v[1], v[0]))
+
+    # the hips keep the legs' axis; the shoulders take the chest's, turned 35 degrees from it
+    assert yaw(turned, "HipL", "HipR") == pytest.approx(yaw(base, "HipL", "HipR"), abs=0.1)
+    assert yaw(turned, "ShoulderL", "ShoulderR") - yaw(base, "ShoulderL", "ShoulderR") == pytest.approx(35.0, abs=0.5)
+    # the chest's axis has no sign of its own (the torso's decides), and zeros mean none
+    flipped = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=-chest))
+    np.testing.assert_allclose(flipped, turned, atol=1e-5)
+    none = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(3)))
+    np.testing.assert_allclose(none, base, atol=1e-5)
+    with pytest.raises((InputError, TypeCheckError), match="shoulder_axis"):
+        fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(2))

@@ -7,6 +7,7 @@ import jax
 
 import numpy as np
 import pytest
+from jaxtyping import TypeCheckError
 
 from jaxskel import batch, builtin, mocap, pipeline, render, skeleton
 from jaxskel.camera import ring_rig
@@ -121,7 +122,8 @@ def test_labels_and_fit_do_not_depend_on_the_padded_size(walk):
     labels = [match.label_graph(g, estimator.descriptors, estimator.options.match) for g in (small, full)]
     np.testing.assert_array_equal(labels[0].nodes, labels[1].nodes)
     assert labels[0].status == labels[1].status == "ok"
-    joints = [estimator._fit(g, lab)[0] for g, lab in zip((small, full), labels)]
+    grid = staged.carved.grid
+    joints = [estimator._fit(staged.graph, g, lab, grid)[0] for g, lab in zip((small, full), labels)]
     np.testing.assert_allclose(joints[0], joints[1], atol=1e-4)
 
 
@@ -157,3 +159,33 @@ def test_jumping_jacks_frames_the_paper_grid_cuts_are_labelled_on_the_fallback_g
         whole, errors = label_errors(default)
         assert whole.status == "ok" and whole.carved.grid.shape == pipeline.FALLBACK_GRID_SHAPE
         assert np.all(errors < LIMB_RADIUS_M), (frame, errors)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.5, 2.0])
+def test_chest_axis_is_the_long_axis_of_the_chest(angle):
+    # voxel centres of a chest 0.36 m wide and 0.20 m deep, from the neck 0.40 m down, turned by
+    # ``angle`` about z, around a neck at (1, 2, 1.5)
+    step = 0.015
+    x, y, z = np.meshgrid(np.arange(-0.18, 0.18, step), np.arange(-0.10, 0.10, step), np.arange(1.1, 1.5, step), indexing="ij")
+    c, s = np.cos(angle), np.sin(angle)
+    neck = np.array([1.0, 2.0, 1.5])
+    points = np.stack([c * x - s * y, s * x + c * y, z], -1).reshape(-1, 3) + [neck[0], neck[1], 0.0]
+    axis = pipeline.chest_axis(points, neck)
+    assert axis[2] == 0 and np.linalg.norm(axis) == pytest.approx(1.0)
+    assert abs(axis @ [c, s, 0.0]) > np.cos(np.radians(1.0))
+    # a round cross-section has no long axis; nor have a few voxels
+    round_chest = points[np.linalg.norm(points[:, :2] - neck[:2], axis=1) < 0.10]
+    np.testing.assert_array_equal(pipeline.chest_axis(round_chest, neck), np.zeros(3))
+    np.testing.assert_array_equal(pipeline.chest_axis(points[:20], neck), np.zeros(3))
+    with pytest.raises((pipeline.InputError, TypeCheckError), match="voxels"):
+        pipeline.chest_axis(points[:, :2], neck)
+
+
+def test_chest_axis_of_a_carved_body_follows_its_shoulders(walk):
+    estimator, rig, positions, names, truth = walk
+    for frame in range(0, positions.shape[0], 30):
+        result = estimator(render.render_silhouettes(rig, positions[frame], names))
+        axis = pipeline.labels_chest_axis(result.graph, result.labels, result.grid)
+        shoulders = truth[frame, JOINT_INDEX["ShoulderL"]] - truth[frame, JOINT_INDEX["ShoulderR"]]
+        shoulders[2] = 0
+        assert abs(axis @ shoulders) / np.linalg.norm(shoulders) > np.cos(np.radians(10.0))
