@@ -349,8 +349,9 @@ def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template, sh
 # The chest's cross-section: the hull's voxels 0.05-0.25 m below the neck node and within 0.20 m of
 # it in the ground plane. Measured on every 20th frame of the Table 1 sequences, its long axis
 # lies 3.2 degrees (median; 13.0 at the 90th percentile) from the mocap shoulders' line, the legs'
-# hinges (Labels.left_axis) 7.9 (30.2): in 02_05 5.3 against 15.9 degrees. Slabs of 0.04-0.10 to
-# 0.15-0.30 m and radii of 0.17-0.35 m gave 3.2-4.6 degrees.
+# hinges (Labels.left_axis) 7.9 (30.2): in 02_05 3.1 against 15.9 degrees; on the frames between
+# 3.3 (13.0) against 7.6 (30.7). Slabs of 0.04-0.10 to 0.15-0.30 m and radii of 0.17-0.35 m gave
+# 3.2-4.6 degrees.
 CHEST_SLAB = (0.05, 0.25)
 CHEST_RADIUS = 0.20
 # Fewer voxels than this, or a cross-section whose long axis is less than this many times its
