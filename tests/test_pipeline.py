@@ -13,6 +13,7 @@ from jaxskel import batch, builtin, mocap, pipeline, render, skeleton
 from jaxskel.camera import ring_rig
 from jaxskel.cli import main
 from jaxskel.config import DataConfig, ExperimentConfig
+from jaxskel.graph import SkeletalGraph
 from jaxskel.skeleton import JOINT_INDEX, JOINTS
 
 # The paper's limb-error radius: a hand or foot farther than this from ground truth is an error.
@@ -189,3 +190,6 @@ def test_chest_axis_of_a_carved_body_follows_its_shoulders(walk):
         shoulders = truth[frame, JOINT_INDEX["ShoulderL"]] - truth[frame, JOINT_INDEX["ShoulderR"]]
         shoulders[2] = 0
         assert abs(axis @ shoulders) / np.linalg.norm(shoulders) > np.cos(np.radians(10.0))
+    # a graph without voxels (from its padded form) has no chest: the shoulders then turn with the torso
+    bare = SkeletalGraph.from_padded(result.graph.to_padded(128))
+    np.testing.assert_array_equal(pipeline.labels_chest_axis(bare, result.labels, result.grid), np.zeros(3))
