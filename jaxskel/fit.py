@@ -635,7 +635,6 @@ _N_HANG_BENDS = 36
 _ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
 _ELBOW_BONES = np.array([_BONE_TO["ElbowL"], _BONE_TO["ElbowR"]])
 _HAND_LABELS = np.array([LABELLED_JOINTS.index("HandL"), LABELLED_JOINTS.index("HandR")])
-_SHOULDER_JOINTS = np.array([JOINT_INDEX["ShoulderL"], JOINT_INDEX["ShoulderR"]])
 _SHOULDER_BONES = np.array([_BONE_TO["ShoulderL"], _BONE_TO["ShoulderR"]])
 _LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
 _TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
@@ -719,11 +718,11 @@ def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, le
         """Joints for a torso facing ``lat`` (left) and each limb's bend turned by ``bends`` (4,) rad
         about its root-to-end axis from the template's bend."""
         fwd = jnp.cross(up, lat)
-        rest_dir = (rest[_BONE_CHILD] - rest[_BONE_PARENT]) @ frame_rotation(lat).T  # rest directions, turned
+        rest_bones = rest[_BONE_CHILD] - rest[_BONE_PARENT]
+        rest_dir = rest_bones @ frame_rotation(lat).T  # rest directions, turned
         lat_s = _orthogonal_unit(jnp.where(has_shoulder_axis, shoulder_axis, lat), up, lat)
         lat_s = jnp.where(jnp.dot(lat_s, lat) < 0, -lat_s, lat_s)
-        girdle = (rest[_SHOULDER_JOINTS] - rest[JOINT_INDEX["Neck"]][None, :]) @ frame_rotation(lat_s).T
-        rest_dir = rest_dir.at[_SHOULDER_BONES].set(girdle)
+        rest_dir = rest_dir.at[_SHOULDER_BONES].set(rest_bones[_SHOULDER_BONES] @ frame_rotation(lat_s).T)
         rest_dir = rest_dir / jnp.maximum(jnp.linalg.norm(rest_dir, axis=-1, keepdims=True), 1e-9)
         joints = [None] * N_JOINTS
         joints[_PELVIS] = anchor

@@ -398,11 +398,11 @@ def labels_chest_axis(graph: SkeletalGraph, labels: match.Labels, grid: GridSpec
         return np.zeros(3, np.float32)
     neck = graph.positions[neck]
     # the slab's layers first, on the integer column: converting every voxel took 0.7 ms a frame
-    origin, size = np.asarray(grid.origin, np.float64), grid.voxel_size
+    origin_z, size = float(grid.origin[2]), grid.voxel_size
     z = graph.voxels[:, 2]
-    low, high = (neck[2] - CHEST_SLAB[1] - origin[2]) / size - 1.0, (neck[2] - CHEST_SLAB[0] - origin[2]) / size
+    low, high = (neck[2] - CHEST_SLAB[1] - origin_z) / size - 1.0, (neck[2] - CHEST_SLAB[0] - origin_z) / size
     layers = graph.voxels[(z >= low) & (z <= high)]
-    return chest_axis(origin + (layers + 0.5) * size, neck).astype(np.float32)
+    return chest_axis(grid.index_to_world(layers), neck).astype(np.float32)
 
 
 def _labelled(padded: PaddedGraph, labels: match.Labels):
