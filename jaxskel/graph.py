@@ -368,7 +368,8 @@ def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
     first, second = contacts[keep, 0], contacts[keep, 1]
     # tree path lengths through the lowest common ancestor, the deepest node both paths to the root share
     step = np.zeros(n)
-    step[graph.edges()[:, 0]] = graph.edge_lengths()
+    child = graph.parent >= 0
+    step[child] = np.linalg.norm(graph.positions[child] - graph.positions[graph.parent[child]], axis=1)
     anc, dist = _ancestors_and_depths(graph.parent, step)
     common = np.where(anc[first] & anc[second], dist, -np.inf).max(axis=1)
     np.maximum.at(gaps, slot[first], dist[first] + dist[second] - 2.0 * common)
@@ -523,7 +524,8 @@ def prune_graph(
     old_parent = graph.parent[keep]
     new_parent = np.where(old_parent >= 0, new_index[np.maximum(old_parent, 0)], -1)
     nov = graph.node_of_voxel
-    new_nov = np.where(nov >= 0, new_index[owner_arr[np.maximum(nov, 0)]], -1) if nov.size else nov
+    # one gather through the composed table; its extra last entry maps nov -1 (no node) to -1
+    new_nov = np.append(new_index[owner_arr], -1)[nov] if nov.size else nov
     contacts = graph.end_contacts
     if contacts.shape[0]:
         # the remaining end nodes' contacts; a removed node's pass to the junction that takes its voxels

@@ -334,13 +334,14 @@ def scoop_skeleton(
     # Missing neighbours point to an extra node n_blocks without edges of its own (a sink), so the
     # table needs no masking.
     bstride = np.array([bshape[1] * bshape[2], bshape[2], 1])
-    nb = np.take(lut, blocks[:, None] + (NEIGHBOURS_26 @ bstride)[None, :])
+    # int32 indices: half the memory traffic of the (n_blocks, 26) table in int64
+    nb = np.take(lut, blocks.astype(np.int32)[:, None] + (NEIGHBOURS_26 @ bstride).astype(np.int32)[None, :])
     masks_ext = np.zeros(n_blocks + 1, np.uint8)  # the sink's mask is empty: it touches nothing
     masks_ext[:n_blocks] = masks
     facing = _FACING[b]
     touch = (masks_ext[:n_blocks, None] & facing[None, :]) != 0
     touch &= (np.take(masks_ext, nb) & facing[None, ::-1]) != 0  # offset 25 - c is -(offset c)
-    nb = np.where(touch, nb, n_blocks)
+    nb += (np.int32(n_blocks) - nb) * ~touch  # = where(touch, nb, n_blocks), branch-free: several times faster
     indptr = np.empty(n_blocks + 2, np.int32)
     indptr[: n_blocks + 1] = np.arange(0, 26 * (n_blocks + 1), 26)
     indptr[n_blocks + 1] = 26 * n_blocks
@@ -463,32 +464,34 @@ def scoop_skeleton(
     touching = near >= 0
     end_contacts = node_pairs(mine[touching], near[touching], n_nodes)
 
-    # voxels -> nodes (the graph lists the seed component's voxels)
+    # voxels -> nodes (the graph lists the seed component's voxels; selected on the 1-D columns,
+    # several times cheaper than selecting rows of the stacked (V, 3) array)
     node_v = np.take(block_node, vb)
-    voxels = np.stack([x, y, z], axis=1)
+    columns = (x, y, z)
     if n_disc:
         kept_v = node_v >= -1
-        voxels, node_v = voxels[kept_v], node_v[kept_v]
+        columns, node_v = tuple(c[kept_v] for c in columns), node_v[kept_v]
+    voxels = np.stack(columns, axis=1)
 
     vs = grid.voxel_size
     positions = np.asarray(grid.origin) + (pos + 0.5) * vs
     graph = SkeletalGraph(positions, cl_parent_arr, np.sqrt(np.maximum(r2, 0.0)) * vs, voxels, node_v, end_contacts)
     return ScoopResult(graph, seed, n_voxels, n_scooped, discarded,
                        STATUS_DISCONNECTED if n_disc else STATUS_OK,
-                       _fill_near(voxels, pos[0], params.head_probe_radius / vs))
+                       _fill_near(columns, pos[0], params.head_probe_radius / vs))
 
 
-def _fill_near(voxels, centre, radius) -> float:
+def _fill_near(columns, centre, radius) -> float:
     """Share of the ball of ``radius`` around ``centre`` (both in voxels; a voxel's index is its
-    centre) that ``voxels`` (V, 3) fill. Column by column: reductions over the short axis of a
-    (V, 3) array cost ten times more."""
-    d2 = sum((voxels[:, a] - centre[a]) ** 2 for a in range(3))
+    centre) that the voxels fill, given as their three index columns (1-D arrays: reductions over
+    the short axis of a (V, 3) array, or its strided columns, cost several times more)."""
+    d2 = sum((c - a) ** 2 for c, a in zip(columns, centre))
     return float(np.count_nonzero(d2 <= radius * radius) / (4.0 / 3.0 * np.pi * radius**3))
 
 
 def _csr(nb: np.ndarray, keep: np.ndarray, n: int) -> csr_matrix:
     """CSR adjacency from a neighbour table ``nb (n, k)`` and a mask of the entries to keep."""
-    indices = nb[keep]
+    indices = np.compress(keep.ravel(), nb)  # twice as fast as nb[keep] on these scattered masks
     indptr = np.zeros(n + 1, np.int32)
     # row counts by a uint8 dot product: faster than count_nonzero along an axis
     np.cumsum(keep.view(np.uint8) @ np.ones(keep.shape[1], np.uint8), out=indptr[1:])
