@@ -77,7 +77,7 @@ def _figures(config, out: Path, per_sequence: dict, metrics: dict) -> None:
     ok = np.concatenate([s["ok"] for s in per_sequence.values()])
     if ok.any():
         viz.fig3a_boxplots(errors, ok, figures / "fig3a_joint_errors.png")
-    viz.fig3b_within_curve(errors, ok, figures / "fig3b_all_joints_within.png")
+    viz.fig3b_within_curve(errors, ok, figures / "fig3b_joints_within.png")
     for name, seq in per_sequence.items():
         if name == "13_18" or len(per_sequence) == 1:
             hand = JOINTS.index("HandL")
@@ -96,7 +96,9 @@ def _print_summary(config, metrics, errors=()) -> None:
     print(evaluate.table1_markdown(metrics))
     print("median error per joint [mm]: " + ", ".join(
         f"{j} {total['joint_error_mm'][j]['median']:.0f}" for j in JOINTS if total["joint_error_mm"][j]["median"] is not None))
-    print("all joints within 50 / 100 mm: {:.1%} / {:.1%}".format(total["all_joints_within"]["50"], total["all_joints_within"]["100"]))
+    print("joints within 50 / 100 mm: {:.1%} / {:.1%}; frames with all joints within: {:.1%} / {:.1%}".format(
+        total["joints_within"]["50"], total["joints_within"]["100"],
+        total["all_joints_within"]["50"], total["all_joints_within"]["100"]))
     if metrics["timing_ms"]:
         print("median ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["timing_ms"].items()))
 
@@ -147,6 +149,8 @@ def run_sweep(config: ExperimentConfig, out: Path, scheduler=None, workers=None,
             **{f"{j}_err_%": 100 * total["limb_error_rate"][j] for j in total["limb_error_rate"]},
             "median_mm_max_joint": max(v["median"] for v in total["joint_error_mm"].values() if v["median"] is not None)
             if total["evaluated"] else float("nan"),
+            "joints_within_50_%": 100 * total["joints_within"]["50"],
+            "joints_within_100_%": 100 * total["joints_within"]["100"],
             "within_50_%": 100 * total["all_joints_within"]["50"],
             "within_100_%": 100 * total["all_joints_within"]["100"],
         })

@@ -41,7 +41,7 @@ def run_demo(out_dir: Path = Path("out/demo"), n_cameras: int = 10) -> dict:
     figures = out_dir / "figures"
     if seq["ok"].any():
         viz.fig3a_boxplots(seq["errors_mm"], seq["ok"], figures / "joint_errors.png")
-    viz.fig3b_within_curve(seq["errors_mm"], seq["ok"], figures / "all_joints_within.png")
+    viz.fig3b_within_curve(seq["errors_mm"], seq["ok"], figures / "joints_within.png")
     frame_path = _frame_figure(config, figures / "frame.png")
     total = metrics["total"]
     print(f"\njaxskel demo: built-in walk, {total['frames']} frames, {n_cameras} cameras, "
@@ -51,7 +51,8 @@ def run_demo(out_dir: Path = Path("out/demo"), n_cameras: int = 10) -> dict:
         stats = total["joint_error_mm"][joint]
         if stats["median"] is not None:
             print(f"  {joint:<10}           {stats['median']:7.1f} {stats['p95']:7.1f}")
-    print(f"all joints within 50 / 100 mm: {total['all_joints_within']['50']:.1%} / {total['all_joints_within']['100']:.1%}")
+    print(f"joints within 50 / 100 mm: {total['joints_within']['50']:.1%} / {total['joints_within']['100']:.1%}; "
+          f"frames with all joints within: {total['all_joints_within']['50']:.1%} / {total['all_joints_within']['100']:.1%}")
     print("median ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["timing_ms"].items()))
     print(f"wrote {out_dir / 'metrics.json'}, {frame_path} and {figures}")
     return metrics

@@ -7,6 +7,11 @@ Conventions (documented in the README):
 - a frame that failed (no estimate, status other than ok) counts as a limb error for every limb and
   as "not within" for every threshold, so failures never flatter the numbers; the per-joint error
   statistics are over the frames that have an estimate.
+- Fig. 3b has two readings, both reported: ``joints_within`` is the share of all joint estimates
+  (frames x joints) within a threshold, the paper's "how many joints are correctly classified"
+  (its "on average, all joints are within 50 mm ... in more than half of all frames" is this share
+  at 50 mm, the mean over joints of each joint's share of frames); ``all_joints_within`` is the
+  stricter share of frames whose every joint is within it.
 """
 
 from __future__ import annotations
@@ -80,6 +85,8 @@ def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Ite
     block["joint_error_mm"] = stats
     worst = _worst_joint_error(errors_mm, ok)
     block["all_joints_within"] = {str(t): (float(np.mean(worst <= t)) if n else 0.0) for t in WITHIN_THRESHOLDS_MM}
+    shares = joints_within_curve(errors_mm, ok, WITHIN_THRESHOLDS_MM)
+    block["joints_within"] = {str(t): float(v) for t, v in zip(WITHIN_THRESHOLDS_MM, shares)}
     return block
 
 
@@ -95,6 +102,17 @@ def all_joints_within_curve(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray,
     """Fig. 3b: share of frames whose every joint is within each threshold (failed frames never are)."""
     worst = _worst_joint_error(np.asarray(errors_mm, dtype=np.float64), np.asarray(ok, bool))
     return np.array([np.mean(worst <= t) if worst.size else 0.0 for t in thresholds])
+
+
+def joints_within_curve(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, thresholds=CURVE_THRESHOLDS_MM) -> np.ndarray:
+    """Fig. 3b as the paper plots it: share of all joint estimates (frames x joints) within each
+    threshold; every joint of a failed frame, and a NaN error, is not within."""
+    errors_mm = np.asarray(errors_mm, dtype=np.float64)
+    ok = np.asarray(ok, bool)
+    if errors_mm.size == 0:
+        return np.zeros(len(thresholds))
+    errors = np.where(ok[:, None] & np.isfinite(errors_mm), errors_mm, np.inf)
+    return np.array([np.mean(errors <= t) for t in thresholds])
 
 
 def build_metrics(per_sequence: Mapping[str, Mapping], timing_ms: Mapping[str, float] | None = None) -> dict:

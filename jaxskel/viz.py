@@ -40,14 +40,18 @@ def fig3a_boxplots(errors_mm: np.ndarray, ok: np.ndarray, path: Path) -> Path:
 
 
 def fig3b_within_curve(errors_mm: np.ndarray, ok: np.ndarray, path: Path) -> Path:
-    """Share of frames with all joints within a threshold (paper's Fig. 3b), with the paper's two points."""
+    """The paper's Fig. 3b: the share of joint estimates within a threshold (what the paper plots,
+    :func:`jaxskel.evaluate.joints_within_curve`), with the paper's two points, and the stricter
+    share of frames with all joints within it."""
     thresholds = evaluate.CURVE_THRESHOLDS_MM
-    curve = evaluate.all_joints_within_curve(errors_mm, ok, thresholds)
+    joints = evaluate.joints_within_curve(errors_mm, ok, thresholds)
+    frames = evaluate.all_joints_within_curve(errors_mm, ok, thresholds)
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(thresholds, 100 * curve, label="jaxskel")
+    ax.plot(thresholds, 100 * joints, label="jaxskel: joints within")
+    ax.plot(thresholds, 100 * frames, ls="--", label="jaxskel: frames with all joints within")
     ax.plot([50, 100], [50, 95], "o", color="tab:red", label="paper: >50 % at 50 mm, >95 % at 100 mm")
     ax.set_xlabel("threshold [mm]")
-    ax.set_ylabel("frames with all joints within [%]")
+    ax.set_ylabel("within the threshold [%]")
     ax.set_ylim(0, 101)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")

@@ -37,6 +37,8 @@ def _recompute(frames_csv: Path) -> dict:
         out["limb_errors"][limb] = sum(r["ok"] != "1" or float(r[f"err_{limb}"]) > 100.0 for r in rows)
     worst = [max(float(r[f"err_{j}"]) for j in joints) if r["ok"] == "1" else float("inf") for r in rows]
     out["within_100"] = sum(w <= 100.0 for w in worst) / len(rows)
+    within = [r["ok"] == "1" and float(r[f"err_{j}"]) <= 100.0 for r in rows for j in joints]
+    out["joints_within_100"] = sum(within) / len(within)
     ok_rows = [r for r in rows if r["ok"] == "1"]
     out["median_head"] = float(np.median([float(r["err_Head"]) for r in ok_rows])) if ok_rows else None
     # The error column must be the distance between the estimate and truth columns.
@@ -60,6 +62,7 @@ def test_small_run_metrics_match_frames(cmu_dir, tmp_path):
         assert block["failed"] == independent["failed"]
         assert block["limb_errors"] == independent["limb_errors"]
         assert block["all_joints_within"]["100"] == pytest.approx(independent["within_100"])
+        assert block["joints_within"]["100"] == pytest.approx(independent["joints_within_100"])
         if independent["median_head"] is not None:
             assert block["joint_error_mm"]["Head"]["median"] == pytest.approx(independent["median_head"])
     assert on_disk["total"]["frames"] == 8
