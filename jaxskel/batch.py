@@ -122,6 +122,7 @@ def pipeline_options(config: ExperimentConfig):
     return pipeline.options_from_sections(
         grid_shape=config.grid.shape, voxel_size=config.grid.voxel_size, fallback_grid_shape=config.grid.fallback_shape,
         carve=config.carve, scoop=config.scoop, prune=config.prune, match=config.match, fit=config.fit,
+        elbows=config.elbows,
     )
 
 

@@ -159,7 +159,7 @@ class SweepConfig:
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     """A whole experiment. ``experiment`` names the runner in ``experiments/`` (``evaluate``,
-    ``sweep``). Stage sections (``carve``, ``scoop``, ``prune``, ``match``, ``fit``) hold the
+    ``sweep``). Stage sections (``carve``, ``scoop``, ``prune``, ``match``, ``fit``, ``elbows``) hold the
     keyword arguments of that stage's parameters and are validated against them. ``workers``: local
     worker processes (null: one per core). ``report_timing``: put median stage times in
     metrics.json (the one field that differs between two runs of the same config; set false for
@@ -177,6 +177,7 @@ class ExperimentConfig:
     fit: dict = dataclasses.field(default_factory=dict)
     sweep: SweepConfig = SweepConfig()
     prune: dict = dataclasses.field(default_factory=dict)
+    elbows: dict = dataclasses.field(default_factory=dict)
     workers: int | None = None
     report_timing: bool = True
 

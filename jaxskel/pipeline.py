@@ -41,7 +41,7 @@ from jaxskel.errors import InputError
 from jaxskel.graph import (DEFAULT_MAX_NODES, PRUNE_CUT_GAP, PRUNE_CUT_WEIGHT, PRUNE_FACTOR, PRUNE_MIN_END_NODES,
                            PRUNE_MIN_LENGTH, PRUNE_RISE_WEIGHT, PRUNE_UPPER_BODY, PaddedGraph, SkeletalGraph, prune_graph)
 from jaxskel.grid import PAPER_SHAPE, PAPER_VOXEL_SIZE, GridSpec
-from jaxskel.skeleton import LABELLED_JOINTS, Template
+from jaxskel.skeleton import JOINT_INDEX, LABELLED_JOINTS, Template
 
 STAGES = ("carve", "scoop", "match", "fit")
 # Carving's statuses, as the pipeline names them.
@@ -91,6 +91,43 @@ def padded_size(n_nodes: int, max_nodes: int) -> int:
     return next(size for size in padded_sizes(max_nodes) if size >= n_nodes)
 
 
+# A bent arm's elbow from the stub that pruning removed there (elbows_from_stubs). Measured on every
+# 20th Table 1 frame, against session 10's estimates: of the 193 arms whose elbow was more than
+# 10 cm off while hand and shoulder were within it, 133 had such a stub within 10 cm of the mocap
+# elbow. Placing the elbow on it took the elbows farther than 10 cm from 17.1 / 16.7 % to 12.1 /
+# 11.3 % of frames, and all joints within 10 cm from 65.7 to 71.5 %; on the frames between, not
+# used to choose, 19.1 / 16.9 -> 13.6 / 12.4 % and 63.6 -> 69.3 %. A stub closer than 0.15 m
+# (the side margin) to the other shoulder than to its own is a chest bump: without the margin
+# 44 elbows within 10 cm were moved away from it, with it 7 (100 and 109 brought within).
+# Tolerances of 0.04 / 0.08 m gave 67.6 / 67.1 % without the margin.
+ELBOW_STUB_TOLERANCE = 0.06
+ELBOW_STUB_SIDE_MARGIN = 0.15
+ELBOW_STUB_REACH = 0.10
+
+
+@dataclasses.dataclass(frozen=True)
+class ElbowParams:
+    """Where a fitted arm's elbow goes when pruning removed an end node at it (see
+    :func:`elbows_from_stubs`).
+
+    ``tolerance`` (m, 0: off): a removed end node is the elbow's stub when its distances to the
+    fitted shoulder and hand differ from the upper arm's and the forearm's lengths by less than this
+    in sum. ``side_margin`` (m): it must lie at least this much closer to its own shoulder than to
+    the other one. ``reach`` (m): the elbow goes to the point of the arm's circle of possible
+    elbows nearest the stub, which must lie within this distance of it.
+    """
+
+    tolerance: float = ELBOW_STUB_TOLERANCE
+    side_margin: float = ELBOW_STUB_SIDE_MARGIN
+    reach: float = ELBOW_STUB_REACH
+
+    def __post_init__(self):
+        for name in ("tolerance", "side_margin", "reach"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise InputError(f"ElbowParams.{name}: expected a finite number of metres >= 0, got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class PipelineOptions:
     """Everything the estimator needs besides the rig and the template.
@@ -100,8 +137,9 @@ class PipelineOptions:
     first grid cuts (default :data:`FALLBACK_GRID_SHAPE`; None: off, the paper's grid alone); the
     frame keeps the larger grid's result. ``carve``: keyword arguments of :func:`jaxskel.carve.make_carver`
     (for both grids). ``scoop``, ``prune``, ``match``, ``fit``: each
-    stage's parameters. ``max_nodes``: the largest padded graph size; each graph is padded to the
-    smallest of :func:`padded_sizes` that holds it (static: one compilation per size).
+    stage's parameters. ``elbows``: the bent arms' elbows from pruned stubs, after the fit
+    (:class:`ElbowParams`). ``max_nodes``: the largest padded graph size; each graph is padded to
+    the smallest of :func:`padded_sizes` that holds it (static: one compilation per size).
     """
 
     grid_shape: tuple[int, int, int] = PAPER_SHAPE
@@ -119,6 +157,7 @@ class PipelineOptions:
     # tests/test_robustness.py past 10 cm (measured before the legs' left axis). 1 is kept.
     fit: fit.FitParams = fit.FitParams(girdle_prior_weight=GIRDLE_PRIOR_WEIGHT)
     max_nodes: int = DEFAULT_MAX_NODES
+    elbows: ElbowParams = ElbowParams()
 
     def __post_init__(self):
         fallback = self.fallback_grid_shape
@@ -137,7 +176,7 @@ class PipelineOptions:
 
 def options_from_sections(grid_shape=PAPER_SHAPE, voxel_size=PAPER_VOXEL_SIZE, carve=None, scoop=None, prune=None,
                           match=None, fit=None, max_nodes: int = DEFAULT_MAX_NODES, path=None,
-                          fallback_grid_shape=FALLBACK_GRID_SHAPE) -> PipelineOptions:
+                          fallback_grid_shape=FALLBACK_GRID_SHAPE, elbows=None) -> PipelineOptions:
     """PipelineOptions from plain mappings (config sections), each validated against its stage's dataclass."""
     from jaxskel import fit as fit_module
     from jaxskel import match as match_module
@@ -152,6 +191,7 @@ def options_from_sections(grid_shape=PAPER_SHAPE, voxel_size=PAPER_VOXEL_SIZE, c
         match=build(match_module.MatchOptions, match or {}, path, "match."),
         fit=build(fit_module.FitParams, {"girdle_prior_weight": GIRDLE_PRIOR_WEIGHT, **(fit or {})}, path, "fit."),
         max_nodes=max_nodes,
+        elbows=build(ElbowParams, elbows or {}, path, "elbows."),
     )
 
 
@@ -305,6 +345,7 @@ class PoseEstimator:
         if status == "ok" and labels.status != "ok":
             status = labels.status
         joints, code = self._fit(graph, padded, labels, grid)
+        joints = elbows_from_stubs(joints, self.template, pruned_ends(staged.scooped.graph, staged.graph), opts.elbows)
         times["fit"] = 1000 * (time.perf_counter() - t_match)
         if status == "ok" and code != 0:
             status = "fit_failed"
@@ -317,6 +358,75 @@ class PoseEstimator:
                                         shoulder_axis=labels_chest_axis(graph, labels, grid))
         joints, code = jax.device_get((result.joints, result.result))
         return np.asarray(joints, dtype=np.float64), int(code)
+
+
+def pruned_ends(scooped: SkeletalGraph, pruned: SkeletalGraph) -> Float[np.ndarray, "K 3"]:
+    """Positions (K, 3) of the end nodes of ``scooped`` (the root aside) that pruning removed:
+    those with no node of ``pruned`` at their position (pruning keeps a node's position as it is)."""
+    ends = scooped.end_nodes()
+    ends = ends[ends != 0]
+    points = scooped.positions[ends]
+    if points.shape[0] == 0 or pruned.n_nodes == 0:
+        return points
+    kept = (points[:, None, :] == pruned.positions[None, :, :]).all(axis=-1).any(axis=1)
+    return points[~kept]
+
+
+def _nearest_elbow(shoulder, hand, upper, fore, point):
+    """The point at ``upper`` from the shoulder and ``fore`` from the hand (a circle about the
+    shoulder-hand axis) nearest ``point``; None when the arm cannot reach or ``point`` is on the axis."""
+    axis = hand - shoulder
+    span = float(np.linalg.norm(axis))
+    if span < 1e-9 or span > upper + fore or span < abs(upper - fore):
+        return None
+    axis = axis / span
+    along = (upper * upper - fore * fore + span * span) / (2.0 * span)
+    centre = shoulder + along * axis
+    away = point - centre
+    away = away - (away @ axis) * axis
+    norm = float(np.linalg.norm(away))
+    if norm < 1e-9:
+        return None
+    return centre + np.sqrt(max(upper * upper - along * along, 0.0)) * away / norm
+
+
+def elbows_from_stubs(joints: Float[np.ndarray, "J 3"], template: Template, stubs: Float[np.ndarray, "K 3"],
+                      params: ElbowParams = ElbowParams()) -> Float[np.ndarray, "J 3"]:
+    """The fitted ``joints`` with each arm's elbow turned about the shoulder-hand axis to the stub
+    that pruning removed at it, where there is one (``stubs``: :func:`pruned_ends`).
+
+    Why: a bent arm pressed to the body (a boxing guard, fists at the chest) joins the torso in the
+    hull, and its scooped graph leaves the elbow as a short stub beside the hand's. Pruning removes
+    the stub (a graph has five end nodes), and the fit, drawn to an arm branch that runs straight
+    from the chest to the hand, bends the elbow the wrong way. The stub still marks the elbow: a
+    removed end node whose distances to the fitted shoulder and hand match the upper arm's and the
+    forearm's lengths (within ``params.tolerance`` in sum), on the arm's own side (at least
+    ``params.side_margin`` closer to its shoulder than to the other). The elbow goes to the point of
+    the arm's circle of possible elbows nearest the best such stub (within ``params.reach`` of it),
+    so every bone keeps its length. Measured: see :data:`ELBOW_STUB_TOLERANCE`.
+    """
+    joints = np.array(joints, dtype=np.float64)
+    stubs = np.asarray(stubs, dtype=np.float64).reshape(-1, 3)
+    if params.tolerance <= 0 or stubs.shape[0] == 0:
+        return joints
+    rest = template.rest_positions
+    for side, other in (("L", "R"), ("R", "L")):
+        s, e, h = (JOINT_INDEX[f"{name}{side}"] for name in ("Shoulder", "Elbow", "Hand"))
+        upper, fore = float(np.linalg.norm(rest[e] - rest[s])), float(np.linalg.norm(rest[h] - rest[e]))
+        shoulder, hand = joints[s], joints[h]
+        to_shoulder = np.linalg.norm(stubs - shoulder, axis=1)
+        to_other = np.linalg.norm(stubs - joints[JOINT_INDEX[f"Shoulder{other}"]], axis=1)
+        score = np.abs(to_shoulder - upper) + np.abs(np.linalg.norm(stubs - hand, axis=1) - fore)
+        for k in np.argsort(score, kind="stable"):
+            if score[k] >= params.tolerance:
+                break
+            if to_other[k] - to_shoulder[k] < params.side_margin:
+                continue
+            elbow = _nearest_elbow(shoulder, hand, upper, fore, stubs[k])
+            if elbow is not None and np.linalg.norm(elbow - stubs[k]) < params.reach:
+                joints[e] = elbow
+                break
+    return joints
 
 
 def place_head(graph: SkeletalGraph, labels: match.Labels, grid: GridSpec, reach: float) -> SkeletalGraph:
