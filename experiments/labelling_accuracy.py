@@ -25,6 +25,11 @@ Definitions
   joints, some end node within 0.10 m of it. Only these frames can be labelled correctly (the
   labelling chooses among end nodes, it cannot create one); the share of reachable frames
   measures the graph, the accuracy among them the labelling.
+- **Reachable before pruning**: the same test on the scooped graph before pruning (its root and
+  every end node). It bounds what any pruning rule and any labelling of the graph's end nodes can
+  reach: a joint with no end node within 0.10 m in the scooped graph has merged with the body in
+  the hull, or scooping left it no branch. ``either_graph`` counts a joint reachable when either
+  graph has such an end node (the pruned graph's head at the crown, as above).
 - A frame whose carve is empty has no labels: it is wrong and not reachable.
 - Also reported: how far eq. 6's neck and pelvis nodes lie from the mocap Neck (base of the
   neck) and Pelvis (the root) in the frames whose five end joints are right, and in how many
@@ -97,10 +102,10 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
 
 
 def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None,
-        offset: int = 0, fallback: bool = True) -> dict:
+        offset: int = 0, fallback: bool = True, n_cameras: int | None = None) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
-    from jaxskel.config import DataConfig, ExperimentConfig, build
+    from jaxskel.config import DataConfig, ExperimentConfig, RigConfig, build
     from jaxskel.skeleton import END_JOINTS
 
     cmu_dir = Path(cmu_dir) if cmu_dir else datasets.cmu_dir()
@@ -122,8 +127,10 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
     start = time.perf_counter()
     fallback_frames = 0  # frames carved on the fallback grid (the first grid cut them)
     five_ends, nearest_end_m = 0, []  # graphs with exactly five end nodes; true end joint -> nearest end node
+    scooped_reach = {}  # per sequence: frames, frames reachable before pruning, and per joint the frames not
     for seq in sequences:
-        cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)))
+        rig_config = RigConfig() if n_cameras is None else RigConfig(n_cameras=n_cameras)
+        cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)), rig=rig_config)
         skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
         rig = batch.sequence_rig(cfg, positions)
         template = skeleton.template_from_asf(skel)
@@ -131,6 +138,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         estimator = pipeline.PoseEstimator(rig, template, options)
         truth_all = skeleton.cmu_joints(positions, names)
         counts = {name: Counter() for name in methods}
+        raw = scooped_reach[seq] = Counter()
         t_seq = time.perf_counter()
         for frame in range(offset, positions.shape[0], step):
             truth = truth_all[frame]
@@ -139,6 +147,15 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
             record = {"sequence": seq, "frame": frame, "carve": carve_status, "grid": list(staged.carved.grid.shape)}
             fallback_frames += tuple(staged.carved.grid.shape) != tuple(options.grid_shape)
             graph, padded = staged.graph, staged.padded
+            raw["frames"] += 1
+            if staged.scooped is not None and staged.scooped.graph.n_nodes:
+                scooped = staged.scooped.graph
+                near = score_frame(scooped.positions, scooped.end_nodes(), np.full(5, -1), truth)["joints_reachable"]
+            else:
+                near = np.zeros(5, bool)
+            raw["reachable"] += bool(near.all())
+            raw.update({f"unreachable:{joint}": 1 for joint, ok in zip(END_JOINTS, near) if not ok})
+            record["reachable_before_pruning"] = near.tolist()
             if graph is not None:  # the graph's own quality, before any labelling
                 ends = graph.positions[graph.end_nodes()]
                 targets = truth[[skeleton.JOINT_INDEX[j] for j in END_JOINTS]]
@@ -146,6 +163,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                 if len(ends):
                     nearest_end_m.extend(np.linalg.norm(ends[:, None] - targets[None], axis=-1).min(axis=0).tolist())
             if padded is None:
+                raw["reachable_either"] += bool(near.all())
                 status = staged.status
                 for name in methods:
                     counts[name].update(frames=1, **{f"status:{status}": 1})
@@ -176,6 +194,8 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                     for k, joint in ((5, "Neck"), (6, "Pelvis")):
                         interior_m[name][joint].append(float(np.linalg.norm(
                             graph.positions[labels.nodes[k]] - truth[skeleton.JOINT_INDEX[joint]])))
+                if name == "default":  # either graph: a head the pipeline moves to its crown counts
+                    raw["reachable_either"] += bool((near | score["joints_reachable"]).all())
                 record[name] = {"status": status, "labels": labels.nodes[:5].tolist(), "reachable": score["reachable"],
                                 "lr": score["joints_lr"].tolist(), "any_side": score["joints_any"].tolist(),
                                 "hypothesis": labels.hypothesis}
@@ -185,10 +205,12 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
             d = per_seq[seq]["default"]
             print(f"{seq}: {d['frames']} frames, all five right {d['share_lr']:.1%} (any side {d['share_any_side']:.1%}), "
                   f"reachable {d['reachable']}, {time.perf_counter() - t_seq:.0f} s", file=sys.stderr, flush=True)
+    raw_total = sum(scooped_reach.values(), Counter())
     total = {name: _summary(sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter()))
              for name in methods}
     return {
         "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "offset": offset,
+                       "n_cameras": RigConfig().n_cameras if n_cameras is None else n_cameras,
                        "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
                        "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
                        "prune": prune, "methods": {
@@ -200,6 +222,13 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         "total": total,
         "fallback_frames": fallback_frames,
         "graph_quality": {"five_end_nodes": five_ends, "frames": len(frames_out),
+                          "reachable_before_pruning": {
+                              "frames": raw_total["reachable"],
+                              "share": raw_total["reachable"] / raw_total["frames"] if raw_total["frames"] else float("nan"),
+                              "unreachable": {j: raw_total[f"unreachable:{j}"] for j in END_JOINTS},
+                              "either_graph": raw_total["reachable_either"],
+                              "sequences": {s: {"frames": c["frames"], "reachable": c["reachable"]}
+                                            for s, c in scooped_reach.items()}},
                           "nearest_end_node_m": {"median": float(np.median(nearest_end_m)) if nearest_end_m else None,
                                                  "p95": float(np.percentile(nearest_end_m, 95)) if nearest_end_m else None}},
         "match_ms_median": {name: float(np.median(v)) if v else None for name, v in match_ms.items()},
@@ -273,8 +302,12 @@ def main(argv=None) -> int:
                              "the pipeline's fallback grid for the frames it cuts)")
     parser.add_argument("--no-fallback", action="store_true",
                         help="carve on the paper's grid alone, without the fallback grid for the frames it cuts")
+    parser.add_argument("--cameras", type=int, metavar="N",
+                        help="cameras in the ring rig (default: the config's 10, as in configs/table1.yaml)")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
+    if args.cameras is not None and args.cameras < 1:
+        parser.error("--cameras must be at least 1")
     if args.step < 1:
         parser.error("--step must be at least 1")
     if args.offset < 0:
@@ -285,7 +318,7 @@ def main(argv=None) -> int:
 
     try:
         result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid, offset=args.offset,
-                     fallback=not args.no_fallback)
+                     fallback=not args.no_fallback, n_cameras=args.cameras)
     except ConfigError as err:
         parser.error(f"--prune: {err}")
     for method in result["total"]:
@@ -305,6 +338,11 @@ def main(argv=None) -> int:
         print(f"\ngraphs with exactly five end nodes: {quality['five_end_nodes']} of {quality['frames']}; a true head, "
               f"hand or foot to the nearest end node: median {100 * near['median']:.1f} cm, 95th percentile "
               f"{100 * near['p95']:.1f} cm")
+    before = quality["reachable_before_pruning"]
+    print(f"reachable before pruning (the scooped graph has an end node within 10 cm of all five): {before['frames']} "
+          f"of {quality['frames']} ({before['share']:.1%}); frames without one near: "
+          + ", ".join(f"{j} {v}" for j, v in before["unreachable"].items())
+          + f"; in the scooped or the pruned graph (its head at the crown): {before['either_graph']}")
     print(f"frames carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1127,3 +1127,42 @@ def test_labelling_accuracy_scoring_rules():
     with pytest.raises(SystemExit) as refused:
         experiment.main(["--grid", "0", "96", "128"])
     assert refused.value.code == 2
+    with pytest.raises(SystemExit) as refused:
+        experiment.main(["--cameras", "0"])
+    assert refused.value.code == 2
+
+
+def test_labelling_accuracy_bound_before_pruning(cmu_dir):
+    """The experiment's bound: a frame is reachable before pruning when the scooped graph has an end
+    node within 10 cm of all five end joints. On two frames of a walk (16_11: every end node apart
+    from the body) both graphs reach all five; the counts add up and the rig's size is the one asked
+    for. Pruning only removes end nodes, so a joint reachable in the pruned graph (the head aside,
+    which the pipeline moves to its crown) is reachable before it; the two frames of a punch below
+    show a hand the hull has lost and one that pruning has lost."""
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location(
+        "_labelling_accuracy", pathlib.Path(__file__).resolve().parents[1] / "experiments" / "labelling_accuracy.py")
+    experiment = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(experiment)
+    result = experiment.run(step=300, sequences=["16_11"], cmu_dir=cmu_dir, progress=False, n_cameras=8)
+    assert result["definition"]["n_cameras"] == 8
+    bound = result["graph_quality"]["reachable_before_pruning"]
+    assert len(result["frames"]) == 2 and bound["sequences"]["16_11"] == {"frames": 2, "reachable": 2}
+    assert bound["frames"] == 2 and bound["share"] == 1.0 and bound["either_graph"] == 2
+    assert bound["unreachable"] == dict.fromkeys(END_JOINTS, 0)
+    for record in result["frames"]:
+        assert record["reachable_before_pruning"] == [True] * 5 and record["default"]["reachable"]
+    # 02_05 frame 440, a punch: the retracted right fist has merged with the chest in the hull, so
+    # no graph has an end node near it, and no labelling can be right.
+    punch = experiment.run(step=10_000, offset=440, sequences=["02_05"], cmu_dir=cmu_dir, progress=False)
+    bound = punch["graph_quality"]["reachable_before_pruning"]
+    assert [(f["frame"], f["reachable_before_pruning"]) for f in punch["frames"]] == [(440, [True, True, False, True, True])]
+    assert bound["frames"] == 0 and bound["either_graph"] == 0 and bound["unreachable"]["HandR"] == 1
+    assert punch["total"]["default"]["correct_lr"] == 0
+    # Frame 260: the scooped graph has an end node at the right hand, and pruning removed it.
+    pruned = experiment.run(step=10_000, offset=260, sequences=["02_05"], cmu_dir=cmu_dir, progress=False)
+    bound = pruned["graph_quality"]["reachable_before_pruning"]
+    assert pruned["frames"][0]["reachable_before_pruning"] == [True] * 5 and not pruned["frames"][0]["default"]["reachable"]
+    assert bound["frames"] == 1 and bound["either_graph"] == 1 and pruned["total"]["default"]["unreachable"]["HandR"] == 1
