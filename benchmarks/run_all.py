@@ -3,7 +3,9 @@
 Prints a table and writes JSON:
 ``{"device": ..., "stages": {"render": {...}, "carve": {"jaxskel_ms", "numpy_ms", "batched_ms"},
 "scoop": {"jaxskel_ms", "kimimaro_ms", "skimage_ms"}, "match": {"jaxskel_ms", ...}, "fit":
-{"jaxskel_ms", ...}, "pipeline": {"ms_per_frame", "fps", "stage_ms"}}}``.
+{"jaxskel_ms", ...}, "pipeline": {"ms_per_frame", "fps", "stage_ms"}}}``. ``cpus``: the CPUs the process ran on, which
+size JAX's CPU thread pool (``jaxskel --cpus 1 bench`` for one thread, :mod:`jaxskel.threads`).
+Scooping, matching and fitting take the carved hulls of real CMU frames when the data are there.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ def _inputs(stage: str) -> dict:
     from jaxskel import datasets
 
     cmu = datasets.cmu_dir(required=False)
-    if stage in ("scoop", "fit") and cmu is not None and cmu.is_dir():
+    if stage in ("scoop", "match", "fit") and cmu is not None and cmu.is_dir():
         return {"source": "cmu"}
     return {}
 
@@ -43,9 +45,13 @@ def _inputs(stage: str) -> dict:
 def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
     import jax
 
+    from jaxskel import threads
+
     chosen = [s for s in STAGES if not stages or s in stages]
+    # The CPUs the process may use size XLA's CPU thread pool (``jaxskel --cpus N bench``).
     report = {"device": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-              "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "quick": quick, "stages": {}}
+              "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "cpus": list(threads.available_cpus()),
+              "quick": quick, "stages": {}}
     for stage in chosen:
         start = time.perf_counter()
         print(f"bench {stage} ...", flush=True)
@@ -59,7 +65,7 @@ def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
 
 
 def format_table(report: dict) -> str:
-    lines = [f"device: {report['device']}", f"{'stage':<10} {'metric':<16} {'value':>10}   paper"]
+    lines = [f"device: {report['device']}, {len(report.get('cpus', ())) or '?'} CPUs", f"{'stage':<10} {'metric':<16} {'value':>10}   paper"]
     for stage, values in report["stages"].items():
         # One level of nesting (e.g. fit's ``cmu`` entry) is shown as ``cmu.ms``.
         flat = {}

@@ -316,8 +316,9 @@ def _executor(workers: int | None, scheduler: str | None):
     import multiprocessing
 
     # spawn, not fork: JAX's runtime is multithreaded and does not survive a fork.
-    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=_worker_init)
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
+                                                  initargs=(context.Value("i", 0),))
 
     def run_many(fn, items):
         futures = [pool.submit(fn, item) for item in items]
@@ -327,9 +328,15 @@ def _executor(workers: int | None, scheduler: str | None):
     return run_many, (lambda: pool.shutdown(cancel_futures=True))
 
 
-def _worker_init():
-    # Workers share the cores: one compute thread each avoids oversubscription.
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+def _worker_init(counter):
+    """Each worker on a CPU of its own, taken in turn: JAX then computes with one thread per
+    worker, and the workers do not contend for the cores (:mod:`jaxskel.threads`)."""
+    from jaxskel import threads
+
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    threads.pin_to_cpu(index)
 
 
 def _save_result(out: Path, result: dict) -> str:

@@ -78,6 +78,9 @@ def _cmd_data(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxskel", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    parser.add_argument("--cpus", type=int, metavar="N",
+                        help="run on N of this machine's CPUs, so that JAX computes with N threads (Linux; default: "
+                             "all). One thread labels and fits a frame faster, carving is slower: see the README")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="run the pipeline on the built-in motion and write figures + metrics.json")
@@ -133,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.cpus is not None:
+            from jaxskel import threads
+
+            threads.limit_cpus(args.cpus)
         return int(args.func(args) or 0)
     except JaxskelError as err:
         if args.debug:
