@@ -65,7 +65,8 @@ def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
 
 
 def format_table(report: dict) -> str:
-    lines = [f"device: {report['device']}, {len(report.get('cpus', ())) or '?'} CPUs", f"{'stage':<10} {'metric':<16} {'value':>10}   paper"]
+    cpus = len(report.get("cpus", ())) or "?"
+    lines = [f"device: {report['device']}, {cpus} CPUs", f"{'stage':<10} {'metric':<16} {'value':>10}   paper"]
     for stage, values in report["stages"].items():
         # One level of nesting (e.g. fit's ``cmu`` entry) is shown as ``cmu.ms``.
         flat = {}
