@@ -9,7 +9,10 @@ pool from the process's CPU affinity when its CPU backend starts and offers no o
 (jax-ml/jax#1539), so :func:`limit_cpus` must run before the first JAX computation.
 
 Batch workers (:func:`jaxskel.batch.run_batch`) each take one CPU this way: the processes are
-the parallelism, and two-thread pools in two processes on two cores only contend.
+the parallelism, and two-thread pools in two processes on two cores only contend. The workers
+take the parent's CPUs in order, so two runs side by side should be given CPUs of their own
+(``taskset -c 0-7 jaxskel run ...`` and ``taskset -c 8-15 jaxskel run ...``), or both would pin
+their workers to the same first CPUs.
 """
 
 from __future__ import annotations
