@@ -512,10 +512,42 @@ def prune_graph(
 
     if all(alive):
         return graph
+    return _without(graph, np.asarray(alive), np.array(owner))
+
+
+def drop_branch(graph: SkeletalGraph, end: int | np.integer) -> SkeletalGraph:
+    """The graph without the end branch of ``end`` (an end node, not the root): its nodes from
+    ``end`` up to the nearest junction (degree >= 3), the junction kept and given their voxels, as
+    one step of :func:`prune_graph` removes them. Raises ``InputError`` when ``end`` is no end node
+    or its branch reaches the root without a junction (the root's own branch)."""
+    n = graph.n_nodes
+    degree = graph.degree()
+    if isinstance(end, bool) or not (0 < int(end) < n) or degree[int(end)] != 1:
+        raise InputError(f"drop_branch: end must be an end node of the graph other than the root, got {end!r}")
+    alive = np.ones(n, dtype=bool)
+    owner = np.arange(n)
+    j = int(end)
+    branch = []
+    while True:
+        branch.append(j)
+        j = int(graph.parent[j])
+        if j == 0 or degree[j] >= 3:
+            break
+    if degree[j] < 3:
+        raise InputError(f"drop_branch: node {end} ends the root's own branch (no junction between it and the root)")
+    alive[branch] = False
+    owner[branch] = j
+    return _without(graph, alive, owner)
+
+
+def _without(graph: SkeletalGraph, alive: np.ndarray, owner: np.ndarray) -> SkeletalGraph:
+    """``graph`` with only the ``alive`` nodes, renumbered in their old order; a removed node's
+    voxels and contacts go to ``owner[node]`` (resolved through removed owners)."""
+    n = graph.n_nodes
     keep = np.flatnonzero(alive)
     new_index = np.full(n, -1, np.int64)
     new_index[keep] = np.arange(keep.size)
-    owner_arr = np.array(owner)
+    owner_arr = owner
     for _ in range(n):  # resolve chains: a junction may itself have been removed later
         nxt = owner_arr[owner_arr]
         if np.array_equal(nxt, owner_arr):
@@ -529,6 +561,6 @@ def prune_graph(
     contacts = graph.end_contacts
     if contacts.shape[0]:
         # the remaining end nodes' contacts; a removed node's pass to the junction that takes its voxels
-        contacts = contacts[np.asarray(alive)[contacts[:, 0]]]
+        contacts = contacts[alive[contacts[:, 0]]]
         contacts = node_pairs(new_index[contacts[:, 0]], new_index[owner_arr[contacts[:, 1]]], keep.size)
     return SkeletalGraph(graph.positions[keep], new_parent, graph.radius[keep], graph.voxels, new_nov, contacts)

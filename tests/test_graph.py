@@ -10,7 +10,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from jaxskel.errors import InputError
-from jaxskel.graph import PaddedGraph, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
+from jaxskel.graph import PaddedGraph, SkeletalGraph, cut_gaps, drop_branch, prune_graph, voxel_contacts
 
 # Path lengths are sums of a few float64 norms: agreement to this is exact up to rounding.
 PATH_TOL = 1e-9
@@ -351,3 +351,28 @@ def test_prune_rejects_bad_parameters():
                    {"cut_weight": -0.1}, {"cut_gap": float("nan")}):
         with pytest.raises(InputError):
             prune_graph(g, **kwargs)
+
+
+def test_drop_branch_removes_one_end_branch_as_pruning_does():
+    """Node 5 carries a 2-node stub (nodes 11, 12); dropping it leaves the trunk, gives the stub's
+    voxels to node 5 and equals the pruning step that removes it. A chain's end (the root's own
+    branch) and a node that is no end node are refused."""
+    g = _graph_from_chains([(0, (0, 0, -1), 10), (5, (1, 0, 0), 2)])
+    voxels = np.arange(13 * 3).reshape(13, 3)
+    g = SkeletalGraph(g.positions, g.parent, g.radius, voxels, np.arange(13))
+    dropped = drop_branch(g, 12)
+    assert dropped.n_nodes == 11 and list(dropped.end_nodes()) == [0, 10] and _is_tree(dropped)
+    assert list(dropped.node_of_voxel[11:]) == [5, 5]
+    pruned = prune_graph(g, prune_factor=0.0, min_length=0.1, min_end_nodes=0)
+    for a, b in ((dropped.positions, pruned.positions), (dropped.parent, pruned.parent),
+                 (dropped.node_of_voxel, pruned.node_of_voxel)):
+        np.testing.assert_array_equal(a, b)
+    # with two limbs on node 5, dropping the long one keeps the stub
+    two = _graph_from_chains([(0, (0, 0, -1), 10), (5, (1, 0, 0), 2), (5, (-1, 0, 0), 6)])
+    kept = drop_branch(two, 18)
+    assert kept.n_nodes == 13 and np.allclose(kept.positions[12], two.positions[12])
+    with pytest.raises(InputError, match="root's own branch"):
+        drop_branch(_graph_from_chains([(0, (0, 0, -1), 3)]), 3)  # a chain: no junction to stop at
+    for bad in (0, 5, 13, -1):
+        with pytest.raises(InputError, match="end node"):
+            drop_branch(g, bad)

@@ -1166,3 +1166,30 @@ def test_labelling_accuracy_bound_before_pruning(cmu_dir):
     bound = pruned["graph_quality"]["reachable_before_pruning"]
     assert pruned["frames"][0]["reachable_before_pruning"] == [True] * 5 and not pruned["frames"][0]["default"]["reachable"]
     assert bound["frames"] == 1 and bound["either_graph"] == 1 and pruned["total"]["default"]["unreachable"]["HandR"] == 1
+
+
+def test_hull_variants_counts_voxels_outside_every_bone():
+    """experiments/hull_variants.py's measure against a hand-made hull: points on the bones, and
+    within a bone's radius plus the margin, are explained; a point beyond that, or far from the
+    body, is not."""
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location(
+        "_hull_variants", pathlib.Path(__file__).resolve().parents[1] / "experiments" / "hull_variants.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    joints = np.array([ADULT_REST[j] for j in JOINTS])
+    elbow, hand = joints[JOINT_INDEX["ElbowL"]], joints[JOINT_INDEX["HandL"]]
+    middle = (elbow + hand) / 2
+    axis = (hand - elbow) / np.linalg.norm(hand - elbow)
+    # a direction square to the forearm, and away from the torso (the left arm hangs at +y)
+    side = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    side *= np.sign(side @ (middle - joints[JOINT_INDEX["Neck"]])) or 1.0
+    reach = study.BONE_RADII["HandL"] + study.MARGIN
+    on_bones = np.array([(joints[a] + joints[b]) / 2 for a, b in BONES])
+    assert study.unexplained_voxels(joints, on_bones) == 0
+    just_in, just_out = middle + (reach - 0.005) * side, middle + (reach + 0.005) * side
+    assert study.unexplained_voxels(joints, np.vstack([on_bones, just_in])) == 0
+    assert study.unexplained_voxels(joints, np.vstack([on_bones, just_out, [[5.0, 5.0, 5.0]]])) == 2
