@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import time
 
 import jax.numpy as jnp
 import pytest
@@ -42,7 +43,8 @@ def test_limit_cpus_in_a_fresh_process():
 
 
 def _affinity(_):
-    return sorted(os.sched_getaffinity(0))
+    time.sleep(1.0)  # long enough that both workers take tasks, not the first alone
+    return os.getpid(), sorted(os.sched_getaffinity(0))
 
 
 @linux_only
@@ -52,9 +54,10 @@ def test_batch_workers_take_a_cpu_each():
     cpus = threads.available_cpus()
     run_many, close = batch._executor(2, None)
     try:
-        got = list(run_many(_affinity, range(2)))
+        got = dict(run_many(_affinity, range(6)))  # worker pid -> its CPUs
     finally:
         close()
-    assert all(len(a) == 1 and a[0] in cpus for a in got), got
+    assert len(got) == 2, got
+    assert all(len(a) == 1 and a[0] in cpus for a in got.values()), got
     if len(cpus) >= 2:
-        assert got[0] != got[1], got
+        assert len({a[0] for a in got.values()}) == 2, got
