@@ -12,7 +12,7 @@ Table 1 sequence (10 cameras, the pipeline's defaults) it
 3. counts the hull's voxels that lie more than ``MARGIN`` outside every bone's capsule (the
    radii of ``BONE_RADII``), the hull the skeleton leaves unexplained;
 4. keeps variant 0 unless another leaves at least ``--min-gain`` (a share) fewer voxels
-   unexplained, and scores the five end joints as ``labelling_accuracy.py`` does (within 10 cm).
+   unexplained, and scores the five end joints with ``labelling_accuracy.py``'s rules (within 10 cm).
 
 It prints, for the pipeline's graphs, the chosen variants and the best variant in hindsight, how
 many frames have head, hands and feet all right. Each frame costs up to seven labellings and fits.
@@ -35,8 +35,6 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-#: A label within this distance (metres) of its ground-truth joint is right (the paper's Table 1).
-TOLERANCE = 0.10
 #: A hull voxel farther than this (metres) outside every bone's capsule is unexplained (3 voxels).
 MARGIN = 0.045
 #: Capsule radius (metres) of each bone, by its child joint: the torso, head and limbs of an adult.
@@ -60,21 +58,14 @@ def unexplained_voxels(joints: np.ndarray, centres: np.ndarray, margin: float = 
     return int(np.count_nonzero(outside > margin))
 
 
-def _all_five_right(positions, labelled, truth) -> bool:
-    from jaxskel.skeleton import END_JOINTS, JOINT_INDEX
-
-    target = truth[[JOINT_INDEX[j] for j in END_JOINTS]]
-    labelled = np.asarray(labelled)
-    found = np.where((labelled >= 0)[:, None], positions[np.maximum(labelled, 0)], np.nan)
-    return bool(np.all(np.linalg.norm(found - target, axis=1) < TOLERANCE))
-
-
 def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, progress: bool = True) -> dict:
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
+    from jaxskel.cli import load_repo_module
     from jaxskel.config import DataConfig, ExperimentConfig
     from jaxskel.errors import InputError
     from jaxskel.graph import drop_branch, prune_graph
 
+    labelling = load_repo_module("experiments", "labelling_accuracy")  # its scoring rules, within 10 cm
     cmu_dir = datasets.cmu_dir()
     if sequences is None:
         sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
@@ -110,7 +101,8 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
                 placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
                 if placed is not graph:
                     graph, padded = placed, placed.to_padded(padded.positions.shape[0])
-                right = _all_five_right(graph.positions, labels.nodes[:5], truth_all[frame])
+                right = bool(labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5],
+                                                   truth_all[frame])["joints_lr"].all())
                 if not (labels.nodes >= 0).any():
                     record["variants"].append({"right": right, "unexplained": None})
                     continue
@@ -135,7 +127,7 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
         counts["chosen"] += pick["right"]
         counts["best_in_hindsight"] += any(v["right"] for v in variants)
     return {"definition": {"step": step, "offset": offset, "min_gain": min_gain, "margin_m": MARGIN,
-                           "bone_radii_m": BONE_RADII, "tolerance_m": TOLERANCE},
+                           "bone_radii_m": BONE_RADII, "tolerance_m": labelling.TOLERANCE},
             "counts": counts, "wall_s": time.perf_counter() - start, "frames": frames}
 
 

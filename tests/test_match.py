@@ -871,17 +871,12 @@ def _scooped_body(pose, yaw_deg):
     """A pruned scooped graph of a synthetic voxel body and its landmarks (head top, hand and foot
     tips). The painter puts the subject's left at +x and the toes at +y, a mirror image in a z-up
     right-handed world; the volume is mirrored in x here so that the body is anatomically right."""
-    import importlib.util
-    import pathlib
-
+    from jaxskel.cli import load_repo_module
     from jaxskel.graph import prune_graph
     from jaxskel.grid import GridSpec
     from jaxskel.scoop import scoop_skeleton
 
-    spec = importlib.util.spec_from_file_location(
-        "_bench_scoop", pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_scoop.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_repo_module("benchmarks", "bench_scoop")
     grid = GridSpec()
     occupancy, landmarks = bench.synthetic_body(pose, grid, np.deg2rad(yaw_deg))
     mirror_x = 2 * grid.origin[0] + grid.shape[0] * grid.voxel_size
@@ -1102,13 +1097,9 @@ def test_labelling_accuracy_scoring_rules():
     """experiments/labelling_accuracy.py's definitions on a hand-made frame: a label is right within
     10 cm of its joint; ignoring sides, within 10 cm of its mirror joint too; -1 is wrong; a frame
     is reachable when every end joint has an end node within 10 cm."""
-    import importlib.util
-    import pathlib
+    from jaxskel.cli import load_repo_module
 
-    spec = importlib.util.spec_from_file_location(
-        "_labelling_accuracy", pathlib.Path(__file__).resolve().parents[1] / "experiments" / "labelling_accuracy.py")
-    experiment = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(experiment)
+    experiment = load_repo_module("experiments", "labelling_accuracy")
     truth = np.array([ADULT_REST[j] for j in JOINTS])
     ends = [JOINT_INDEX[j] for j in END_JOINTS]
     positions = truth[ends] + np.array([[0.0, 0.0, 0.09], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.02], [0.02, 0, 0]])
@@ -1139,13 +1130,9 @@ def test_labelling_accuracy_bound_before_pruning(cmu_dir):
     for. Pruning only removes end nodes, so a joint reachable in the pruned graph (the head aside,
     which the pipeline moves to its crown) is reachable before it; the two frames of a punch below
     show a hand the hull has lost and one that pruning has lost."""
-    import importlib.util
-    import pathlib
+    from jaxskel.cli import load_repo_module
 
-    spec = importlib.util.spec_from_file_location(
-        "_labelling_accuracy", pathlib.Path(__file__).resolve().parents[1] / "experiments" / "labelling_accuracy.py")
-    experiment = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(experiment)
+    experiment = load_repo_module("experiments", "labelling_accuracy")
     result = experiment.run(step=300, sequences=["16_11"], cmu_dir=cmu_dir, progress=False, n_cameras=8)
     assert result["definition"]["n_cameras"] == 8
     bound = result["graph_quality"]["reachable_before_pruning"]
@@ -1172,13 +1159,9 @@ def test_hull_variants_counts_voxels_outside_every_bone():
     """experiments/hull_variants.py's measure against a hand-made hull: points on the bones, and
     within a bone's radius plus the margin, are explained; a point beyond that, or far from the
     body, is not."""
-    import importlib.util
-    import pathlib
+    from jaxskel.cli import load_repo_module
 
-    spec = importlib.util.spec_from_file_location(
-        "_hull_variants", pathlib.Path(__file__).resolve().parents[1] / "experiments" / "hull_variants.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = load_repo_module("experiments", "hull_variants")
     joints = np.array([ADULT_REST[j] for j in JOINTS])
     elbow, hand = joints[JOINT_INDEX["ElbowL"]], joints[JOINT_INDEX["HandL"]]
     middle = (elbow + hand) / 2
