@@ -345,7 +345,8 @@ class PoseEstimator:
         if status == "ok" and labels.status != "ok":
             status = labels.status
         joints, code = self._fit(graph, padded, labels, grid)
-        joints = elbows_from_stubs(joints, self.template, pruned_ends(staged.scooped.graph, staged.graph), opts.elbows)
+        if opts.elbows.tolerance > 0:  # off: no need to look for the removed end nodes
+            joints = elbows_from_stubs(joints, self.template, pruned_ends(staged.scooped.graph, staged.graph), opts.elbows)
         times["fit"] = 1000 * (time.perf_counter() - t_match)
         if status == "ok" and code != 0:
             status = "fit_failed"
