@@ -171,7 +171,7 @@ def test_known_answer_chain(tmp_path):
 
 
 def test_crlf_lf_and_radians_read_the_same(tmp_path):
-    source = Path(mocap.__file__).parent / "data" / "builtin.asf"
+    source = Path(builtin.__file__).parent / "data" / "builtin.asf"
     text = source.read_text()
     (tmp_path / "lf.asf").write_text(text)
     (tmp_path / "crlf.asf").write_bytes(text.replace("\n", "\r\n").encode())
@@ -310,7 +310,7 @@ def test_amc_other_structure_errors(amc_lines):
 
 
 def test_bad_asf(tmp_path):
-    text = (Path(mocap.__file__).parent / "data" / "builtin.asf").read_text().splitlines()
+    text = (Path(builtin.__file__).parent / "data" / "builtin.asf").read_text().splitlines()
     where = {k: i for i, k in reversed(list(enumerate(text)))}  # first line of each text
     femur_length = next(i for i, t in enumerate(text) if t.strip().startswith("length") and i > where["    name lfemur"])
     end_of_femur = next(i for i in range(femur_length, len(text)) if text[i].strip() == "end")
