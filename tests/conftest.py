@@ -5,6 +5,7 @@ are missing on a developer's machine and fail under ``CI=true``.
 """
 
 import os
+from pathlib import Path
 
 import jax
 import pytest
@@ -23,6 +24,11 @@ with install_import_hook("jaxskel", "beartype.beartype"):
         importlib.import_module(_module.name)
 
 from jaxskel import datasets  # noqa: E402
+
+# A relative JAXSKEL_DATA (the README's ``../shared/data``) names a folder beside the checkout; tests
+# that change directory (the notebook's) must still find it.
+if os.environ.get(datasets.ENV_VAR):
+    os.environ[datasets.ENV_VAR] = str(Path(os.environ[datasets.ENV_VAR]).resolve())
 
 
 def _require(path):
