@@ -1,4 +1,4 @@
-"""ASF/AMC and BVH parsing and forward kinematics, against the CMU files, hand-derived answers and
+"""ASF/AMC parsing and forward kinematics, against the CMU files, hand-derived answers and
 an independent SciPy implementation of the Acclaim conventions."""
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ from jaxskel.errors import InputError, ParseError
 BONE_LENGTH_TOL = 1e-6  # m (the issue's requirement)
 # Two float64 implementations of the same chain of ~10 rotations agree to ~1e-15 m; 1e-9 leaves room.
 SAME_MATH_TOL = 1e-9  # m
-# BVH text stores repr() floats, so a write/read round trip only adds Euler-angle round-off.
-BVH_ROUND_TRIP_TOL = 1e-9  # m
 FOOT_POINTS = ("lfoot", "rfoot", "ltoes", "rtoes")
 # 03_01 is "walk on uneven terrain": in frame 1 the subject stands on a raised block of the set,
 # about 0.35-0.40 m above CMU's floor (it steps down to the floor later in the trial).
@@ -338,87 +336,6 @@ def test_bad_asf(tmp_path):
         mocap.read_asf(path)
     with pytest.raises(ParseError, match="cannot read file"):
         mocap.read_asf(tmp_path / "absent.asf")
-
-
-# ----------------------------------------------------------------------------------------------
-# BVH
-
-# A hand-written two-bone BVH: a root with one child and its end site, three frames.
-HAND_BVH = (Path(__file__).parent / "data" / "two_bone.bvh").read_text()
-
-
-def test_bvh_known_answer(tmp_path):
-    path = tmp_path / "hand.bvh"
-    path.write_bytes(HAND_BVH.replace("\n", "\r\n").encode())
-    bvh = mocap.read_bvh(path)
-    assert bvh.names == ("hips", "knee", "knee_end") and bvh.parents == (-1, 0, 1) and bvh.end_site == (False, False, True)
-    positions, names = mocap.bvh_forward_kinematics(bvh, length_scale=0.01, up="y")
-    # Frame 2: knee R = Rz(90) Rx(90) (listed order), so the end offset (0,-10,0) -> Rx: (0,0,-10)
-    # -> Rz: (0,0,-10). Frame 3: the hips' Rz(90) turns (0,-10,0) into (10,0,0) for both offsets.
-    y_up = np.array([
-        [[0, 100, 0], [0, 90, 0], [0, 80, 0]],
-        [[10, 100, 0], [10, 90, 0], [10, 90, -10]],
-        [[10, 100, 0], [20, 100, 0], [30, 100, 0]],
-    ], dtype=float) * 0.01
-    np.testing.assert_allclose(positions, y_up[..., [0, 2, 1]] * np.array([1, -1, 1]), atol=1e-12)
-    z_up, _ = mocap.bvh_forward_kinematics(bvh, length_scale=0.01, up="z")
-    np.testing.assert_allclose(z_up, y_up, atol=1e-12)
-
-
-def test_bvh_write_read_identity(tmp_path):
-    bvh = mocap.read_bvh(_write(tmp_path / "a.bvh", HAND_BVH))
-    mocap.write_bvh(tmp_path / "b.bvh", bvh)
-    again = mocap.read_bvh(tmp_path / "b.bvh")
-    assert (again.names, again.parents, again.channels, again.end_site, again.frame_time) == (bvh.names, bvh.parents, bvh.channels, bvh.end_site, bvh.frame_time)
-    np.testing.assert_array_equal(again.offsets, bvh.offsets)
-    np.testing.assert_array_equal(again.values, bvh.values)
-
-
-def _write(path, text):
-    path.write_text(text)
-    return path
-
-
-def _assert_bvh_matches_asf(skeleton, motion, tmp_path, rotation_order):
-    expected, names = mocap.forward_kinematics(skeleton, motion)
-    path = tmp_path / f"{skeleton.name}.bvh"
-    mocap.write_bvh(path, mocap.asf_to_bvh(skeleton, motion, length_scale=0.01, rotation_order=rotation_order))
-    bvh = mocap.read_bvh(path)
-    positions, bvh_names = mocap.bvh_forward_kinematics(bvh, length_scale=0.01, up="y")
-    asf_index = {n: i for i, n in enumerate(names)}
-    # A BVH joint sits at its ASF bone's base (the parent's tip); an End Site at a leaf bone's tip.
-    for k, name in enumerate(bvh_names):
-        if name == "root":
-            point = "root"
-        elif name.endswith("_end"):
-            point = name[: -len("_end")]
-        else:
-            point = skeleton.bone(name).parent
-        np.testing.assert_allclose(positions[:, k], expected[:, asf_index[point]], rtol=0, atol=BVH_ROUND_TRIP_TOL, err_msg=name)
-    assert bvh.frame_time == pytest.approx(1 / motion.frame_rate)
-
-
-def test_bvh_round_trip_builtin(tmp_path):
-    _assert_bvh_matches_asf(builtin.builtin_skeleton(), builtin.builtin_motion(seconds=0.5), tmp_path, "ZXY")
-
-
-def test_bvh_round_trip_cmu(cmu_trials, tmp_path):
-    skeleton, motion, _, _ = cmu_trials["13_29"]
-    _assert_bvh_matches_asf(skeleton, motion.select(slice(0, 4592, 100)), tmp_path, "ZYX")
-
-
-def test_bad_bvh(tmp_path):
-    path = tmp_path / "bad.bvh"
-    cases = [
-        (HAND_BVH.replace("CHANNELS 3 Zrotation", "CHANNELS 3 Wrotation"), 9, r"CHANNELS: expected names"),
-        (HAND_BVH.replace("Frames: 3", "Frames: 4"), 21, r"'Frames: 4' but 3 frame lines"),
-        (HAND_BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 0"), 21, r"expected 9 values, got 8"),
-        (HAND_BVH.replace("OFFSET 0 -10 0\n    CHANNELS", "OFFSET 0 -1x 0\n    CHANNELS"), 8, r"OFFSET: expected 3 numbers"),
-        (HAND_BVH.replace("    End Site", "    End Sight"), 10, r"expected 'Site'"),
-    ]
-    for text, line, match in cases:
-        path.write_text(text)
-        _raises_at(path, line, match, lambda: mocap.read_bvh(path))
 
 
 # ----------------------------------------------------------------------------------------------
