@@ -46,7 +46,7 @@ Each method is scored on the same graphs: ``default`` (``MatchOptions()``, strai
 left/right post-processing) and ``previous`` (the defaults before they were chosen on these graphs).
 
 Run: ``python experiments/labelling_accuracy.py --step 100 --out FILE.json`` (about 200 frames,
-a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (graph.prune_graph);
+a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (prune.prune_graph);
 ``--grid X Y Z`` another fine grid shape, carved alone (default the paper's 96 x 96 x 128 voxels of 15
 mm, and :data:`jaxskel.pipeline.FALLBACK_GRID_SHAPE` for the frames that grid cuts; ``--no-fallback``:
 the paper's grid alone).

@@ -38,8 +38,9 @@ from jaxskel import carve, fit, match, scoop
 from jaxskel.camera import Rig
 from jaxskel.config import build
 from jaxskel.errors import InputError
-from jaxskel.graph import (DEFAULT_MAX_NODES, PRUNE_CUT_GAP, PRUNE_CUT_WEIGHT, PRUNE_FACTOR, PRUNE_MIN_END_NODES,
-                           PRUNE_MIN_LENGTH, PRUNE_RISE_WEIGHT, PRUNE_UPPER_BODY, PaddedGraph, SkeletalGraph, prune_graph)
+from jaxskel.graph import DEFAULT_MAX_NODES, PaddedGraph, SkeletalGraph
+from jaxskel.prune import (PRUNE_CUT_GAP, PRUNE_CUT_WEIGHT, PRUNE_FACTOR, PRUNE_MIN_END_NODES, PRUNE_MIN_LENGTH,
+                           PRUNE_RISE_WEIGHT, PRUNE_UPPER_BODY, prune_graph)
 from jaxskel.grid import PAPER_SHAPE, PAPER_VOXEL_SIZE, GridSpec
 from jaxskel.skeleton import JOINT_INDEX, LABELLED_JOINTS, Template
 
@@ -52,7 +53,7 @@ GIRDLE_PRIOR_WEIGHT = 1.0
 
 @dataclasses.dataclass(frozen=True)
 class PruneParams:
-    """Keyword arguments of :func:`jaxskel.graph.prune_graph` (a config's ``prune`` section)."""
+    """Keyword arguments of :func:`jaxskel.prune.prune_graph` (a config's ``prune`` section)."""
 
     prune_factor: float = PRUNE_FACTOR
     min_length: float = PRUNE_MIN_LENGTH

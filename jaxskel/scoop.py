@@ -61,7 +61,7 @@ over layer components (~10^2..10^3) and clusters (~10^2):
 7. **Scoop radius.** Each node's radius is the distance (metres) from the node to the farthest voxel
    of its cluster.
 8. **End contacts.** The nodes whose blocks touch an end node's blocks (``SkeletalGraph.end_contacts``,
-   for :func:`jaxskel.graph.cut_gaps`): the voxels' own contacts, from 26 looks per end block
+   for :func:`jaxskel.prune.cut_gaps`): the voxels' own contacts, from 26 looks per end block
    instead of per end voxel (about 0.15 ms per frame, against 0.45-0.7 ms from the voxels).
 
 Nodes are numbered depth-first from the root, so ``parent[i] < i``.
@@ -88,8 +88,9 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from jaxskel.errors import InputError, describe_array
-from jaxskel.graph import SkeletalGraph, node_pairs
+from jaxskel.graph import SkeletalGraph
 from jaxskel.grid import NEIGHBOURS_26, GridSpec
+from jaxskel.prune import node_pairs
 
 
 
@@ -215,7 +216,7 @@ class ScoopResult:
     """What ``scoop_skeleton`` returns.
 
     Attributes:
-        graph: the skeletal graph (unpruned; see ``jaxskel.graph.prune_graph``). Empty (0 nodes)
+        graph: the skeletal graph (unpruned; see ``jaxskel.prune.prune_graph``). Empty (0 nodes)
             when ``status == "empty"``.
         seed: grid index ``(i, j, k)`` of the seed voxel, or None for an empty grid.
         n_voxels: occupied voxels in the grid.
@@ -454,7 +455,7 @@ def scoop_skeleton(
 
     # end contacts: the nodes of blocks touching an end node's. A block's voxels are all one node's,
     # and two blocks touch exactly when a voxel of one is a 26-neighbour of a voxel of the other, so
-    # these are the voxels' contacts (graph.voxel_contacts), from 26 looks per end block instead of
+    # these are the voxels' contacts (prune.voxel_contacts), from 26 looks per end block instead of
     # per voxel.
     degree = np.bincount(cl_parent_arr[1:], minlength=n_nodes) + (cl_parent_arr >= 0)
     node_ext = np.append(block_node, -1)  # the sink: no block

@@ -1,9 +1,6 @@
 """Voxel scooping: known-answer shapes (cylinder, Y, bodies), pruning, loops, degenerate inputs,
 and bookkeeping checked against SciPy (components, Dijkstra) and plain NumPy."""
 
-import importlib.util
-import pathlib
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -14,15 +11,12 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from skimage.measure import euler_number
 
+from jaxskel.bench import scoop as bench
 from jaxskel.errors import InputError
-from jaxskel.graph import PRUNE_CUT_GAP, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
+from jaxskel.graph import SkeletalGraph
 from jaxskel.grid import GridSpec
+from jaxskel.prune import PRUNE_CUT_GAP, cut_gaps, prune_graph, voxel_contacts
 from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, head_crown, scoop_skeleton
-
-_spec = importlib.util.spec_from_file_location(
-    "bench_scoop", pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_scoop.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
 
 GRID = GridSpec()  # the paper's grid: 96 x 96 x 128 voxels of 15 mm
 VOX = GRID.voxel_size

@@ -132,7 +132,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     import importlib.util
 
     from jaxskel import datasets, match, mocap, pipeline, skeleton
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
 
     spec = importlib.util.spec_from_file_location("_scoop_bench", Path(__file__).resolve().parent / "bench_scoop.py")

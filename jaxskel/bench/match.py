@@ -77,7 +77,7 @@ def _cmu_graphs():
     sys.modules[spec.name] = bench_scoop
     spec.loader.exec_module(bench_scoop)
     from jaxskel import datasets, match, mocap, pipeline, scoop, skeleton
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
 
     options = pipeline.PipelineOptions()
     out = []

@@ -212,7 +212,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
     import kimimaro
     from skimage.morphology import skeletonize
 
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
 
     grid = GridSpec()
