@@ -28,8 +28,9 @@ API
 - :func:`carve_frame` ``(silhouettes, carver) -> CarveResult``: places the fine grid from the
   silhouettes alone, then carves it; :func:`carve_batch` does the same for ``(F,C,H,W)`` frames
   with ``vmap``.
-- :func:`carve_hull_numpy`: a plain NumPy implementation of the same rule (the test reference and
-  the benchmark's peer); it projects with :func:`jaxskel.camera.project_points`.
+- :func:`carve_hull_numpy`: a plain NumPy implementation of the same rule that projects every
+  voxel with :func:`jaxskel.camera.project_points` (the tests' reference);
+  :func:`carve_hull_tables` the same from projections computed once per rig (the benchmark's peer).
 
 Grid placement (:func:`carve_frame`)
 -----------------------------------
@@ -49,8 +50,8 @@ Grid placement (:func:`carve_frame`)
    ``status`` sums both up (``"ok"``, ``"cut"``, ``"extra"``, ``"empty"``). Nothing is cut
    silently; nothing comes from ground truth.
 
-Fast path (chosen by measurement, see below)
---------------------------------------------
+Fast path
+---------
 Coarse to fine with block tests: per camera a summed-area table of the silhouette pooled to 8 x 8
 pixel cells ("any foreground") is built by two small matrix products. A block of voxels is
 *vetoed* by a camera when all its corners are in front, the bounding box of their projections
@@ -79,31 +80,18 @@ stored; a rig with lens distortion applies ``camera._distort`` (the polynomial o
 :func:`jaxskel.camera.project_points_jax`) in every camera. ``project_points_jax`` itself is not
 called in the kernels: its ``(P, 3) @ (3, 3)`` product ran 30x slower than the element-wise form.
 
-Measured on the 2-core CPU of the build machine while other jobs loaded it (load 4-9; medians; 10
-cameras, 640 x 480, 96 x 96 x 128 x 15 mm, the built-in walk seen by ``ring_rig``; see
-``benchmarks/bench_carve.py``):
-
-- ``carve_frame`` (placement + carve + occupancy to NumPy): 4.3 ms wall at load 4, 5.7-9.8 ms at
-  load 5-9; 5.3-6.5 ms CPU (both cores). By stage (CPU): placement 0.8-1.0, 8^3 blocks 0.85,
-  4^3 blocks and voxels 2.0, write-out 0.4 ms;
-- ``carve_batch``: 4.4 ms wall per frame at load 4, 5.6-10.6 ms at load 5-9, 5.5-7.2 ms CPU (groups
-  of :data:`BATCH_CHUNK` = 4 frames; groups of 8 ran 8-11 ms wall per frame, groups of 2 6-10 ms).
-  On a CPU batching saves little: the work per frame is the same, only dispatches are shared;
-- NumPy reference: 3.3-10 s per frame (a similar loop took 0.9 s on the idle machine); dense
-  fallback: 20-45 ms;
-- the same work in one jit: 40-55 ms; voxel test via ``project_points_jax``: > 70 ms for 131 k voxels;
-- 8^3 blocks alone leave 150-160 k voxels to test, 4^3 sub-blocks 90-100 k (for 20-25 k in the hull);
-- tables pooled at 4 px: 13 % fewer candidates for +1.5 ms: 8 px kept;
-- precomputed voxel -> pixel tables (47 MB int32 for the paper grid, one read per voxel and camera):
-  15-17 ms for the dense grid, no faster than projecting (1-1.5 ns per voxel and camera once
-  fused) and valid for one fixed grid only: not used. Precomputed *block queries* for the fixed
-  capture lattice did pay (with the capture area cut to the common field of view, 9920 -> 2560
-  coarse blocks): placement 2.4 -> 0.8 ms;
-- bit-packing the silhouettes: nothing to gain, each voxel reads one pixel of each image either way.
+A NumPy peer with precomputed projections
+-----------------------------------------
+:func:`pixel_tables` projects every fine voxel a placed grid can cover (:func:`placement_lattice`) once (each voxel's
+pixel per camera, :class:`PixelTables`); :func:`carve_hull_tables` then carves any grid placed on
+that lattice with one gather and one AND per camera. ``jaxskel bench --stages carve`` times it
+beside the JAX carver. The kernels do not use such tables: once fused, projecting a voxel costs
+about as much as reading its precomputed pixel, and the tables hold one fixed lattice only.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -130,8 +118,8 @@ BLOCK = 8
 SUB = 4
 # Edge of a coarse (placement) block, in fine voxels.
 COARSE_BLOCK = 16
-# carve_batch runs frames through the vmap-ed kernels in groups of this many: on the 2-core build
-# machine groups of 4 ran faster per frame than 8 (whose working set outgrows the caches) or 2.
+# carve_batch runs frames through the vmap-ed kernels in groups of this many: larger groups' working
+# set outgrows a CPU's caches, smaller ones share fewer dispatches.
 BATCH_CHUNK = 4
 # Default headroom of the capture area above the fine grid's height (a jump, a raised arm), metres.
 CAPTURE_HEADROOM = 0.48
@@ -750,9 +738,25 @@ def _check_origin(origin):
     return jnp.asarray(origin, _F32)
 
 
-@functools.lru_cache(maxsize=8)
+def _rig_key(rig: Rig) -> tuple:
+    """The values that define a rig for carving: image size and every camera's K, R, t, distortion."""
+    return (rig.image_shape, tuple(np.asarray(a, np.float64).tobytes() for a in (rig.K, rig.R, rig.t, rig.dist)))
+
+
+# The carvers of carve_hull's last few (rig values, grid shape, voxel size, min_views).
+_CARVERS: collections.OrderedDict = collections.OrderedDict()
+_CARVERS_KEPT = 8
+
+
 def _cached_carver(rig: Rig, shape: tuple[int, int, int], voxel_size: float, min_views: int) -> Carver:
-    return make_carver(rig, shape, voxel_size, min_views=min_views)
+    key = (_rig_key(rig), tuple(shape), float(voxel_size), int(min_views))
+    if key in _CARVERS:
+        _CARVERS.move_to_end(key)
+    else:
+        _CARVERS[key] = make_carver(rig, shape, voxel_size, min_views=min_views)
+        while len(_CARVERS) > _CARVERS_KEPT:
+            _CARVERS.popitem(last=False)
+    return _CARVERS[key]
 
 
 def carve_hull(silhouettes: ArrayLike, rig: Rig, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS) -> Bool[Array, "X Y Z"]:
@@ -847,18 +851,98 @@ def carve_batch(silhouettes: ArrayLike, carver: Carver, *, chunk: int = BATCH_CH
 # --------------------------------------------------------------------------------------------
 
 
+def _pixel_indices(cam, centres: np.ndarray, image_shape) -> np.ndarray:
+    """Flat pixel index ``row * W + col`` of each voxel centre in ``cam`` (float64 projection), or
+    ``H * W`` where the camera does not see it (behind it or outside the image)."""
+    H, W = image_shape
+    uv, depth = project_points(cam.K, cam.R, cam.t, cam.dist, centres)
+    col, row = np.floor(uv[..., 0] + 0.5), np.floor(uv[..., 1] + 0.5)
+    seen = (depth > 0) & (col >= 0) & (col <= W - 1) & (row >= 0) & (row <= H - 1)
+    return np.where(seen, np.where(seen, row, 0) * W + np.where(seen, col, 0), H * W).astype(np.int32)
+
+
+def _with_unseen_pixel(silhouettes: np.ndarray) -> np.ndarray:
+    """(C, H * W + 1): each camera's flattened silhouette and one foreground pixel at index H * W,
+    which every voxel a camera does not see reads (a camera that does not see a voxel does not veto it)."""
+    C = silhouettes.shape[0]
+    return np.concatenate([silhouettes.reshape(C, -1), np.ones((C, 1), bool)], axis=1)
+
+
 def carve_hull_numpy(silhouettes, rig: Rig, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS) -> np.ndarray:
-    """The same rule in plain NumPy (float64, :func:`jaxskel.camera.project_points`): (X, Y, Z) bool."""
-    silhouettes = np.asarray(silhouettes).astype(bool)
-    C, H, W = silhouettes.shape
+    """The same rule in plain NumPy (float64, :func:`jaxskel.camera.project_points`): (X, Y, Z) bool.
+
+    Projects every voxel of ``grid`` through every camera: the reference the tests compare with."""
+    pixels = _with_unseen_pixel(np.asarray(silhouettes).astype(bool))
     centres = grid.centers().reshape(-1, 3)
     ok = np.ones(len(centres), bool)
     seen_by = np.zeros(len(centres), np.int32)
     for c, cam in enumerate(rig.cameras):
-        uv, depth = project_points(cam.K, cam.R, cam.t, cam.dist, centres)
-        col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
-        seen = (depth > 0) & (col >= 0) & (col <= W - 1) & (row >= 0) & (row <= H - 1)
-        hit = silhouettes[c][np.where(seen, row, 0).astype(np.int64), np.where(seen, col, 0).astype(np.int64)]
-        ok &= hit | ~seen
-        seen_by += seen
+        index = _pixel_indices(cam, centres, rig.image_shape)
+        ok &= pixels[c][index]
+        seen_by += index != pixels.shape[1] - 1
     return (ok & (seen_by >= min_views)).reshape(grid.shape)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PixelTables:
+    """Each voxel's pixel in each camera over a fixed lattice: the projections of a static rig,
+    computed once (:func:`pixel_tables`) and read by :func:`carve_hull_tables` for any grid on it.
+
+    ``lattice``: the fine voxels of the capture area (:func:`placement_lattice`); ``pixels`` (C, X, Y, Z) int32, the flat pixel
+    index ``row * W + col`` or ``H * W`` where the camera does not see the voxel; ``seen_by``
+    (X, Y, Z) the cameras that see each voxel.
+    """
+
+    rig: Rig
+    lattice: GridSpec
+    pixels: np.ndarray = dataclasses.field(repr=False)
+    seen_by: np.ndarray = dataclasses.field(repr=False)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.pixels.nbytes + self.seen_by.nbytes)
+
+
+def pixel_tables(rig: Rig, lattice: GridSpec) -> PixelTables:
+    """:class:`PixelTables` of ``rig`` over ``lattice`` (for a carver: :func:`placement_lattice`),
+    projected in float64 as :func:`carve_hull_numpy` projects, one z-layer at a time."""
+    X, Y, Z = lattice.shape
+    pixels = np.empty((len(rig), X, Y, Z), np.int32)
+    axes = [lattice.origin[a] + (np.arange(n) + 0.5) * lattice.voxel_size for a, n in enumerate((X, Y))]
+    gx, gy = np.meshgrid(*axes, indexing="ij")
+    for z in range(Z):
+        layer = np.stack([gx, gy, np.full_like(gx, lattice.origin[2] + (z + 0.5) * lattice.voxel_size)], -1)
+        for c, cam in enumerate(rig.cameras):
+            pixels[c, :, :, z] = _pixel_indices(cam, layer, rig.image_shape)
+    H, W = rig.image_shape
+    seen_by = (pixels != H * W).sum(axis=0, dtype=np.uint8)
+    return PixelTables(rig=rig, lattice=lattice, pixels=pixels, seen_by=seen_by)
+
+
+def placement_lattice(carver: Carver) -> GridSpec:
+    """The fine voxels that the grids :func:`carve_frame` places can cover: the capture area's
+    lattice widened by half the fine grid in x and y (a grid is centred on the person, who may stand
+    at the capture area's border). Only a jump above the capture area leaves it."""
+    pad = np.array([-(-carver.grid_shape[0] // 2), -(-carver.grid_shape[1] // 2), 0])
+    shape = np.asarray(carver.capture.shape) * COARSE_BLOCK + 2 * pad
+    origin = np.asarray(carver.capture.origin) - pad * carver.voxel_size
+    return GridSpec(shape=tuple(int(n) for n in shape), voxel_size=carver.voxel_size, origin=tuple(origin.tolist()))
+
+
+def carve_hull_tables(silhouettes, tables: PixelTables, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS) -> np.ndarray:
+    """:func:`carve_hull_numpy` from precomputed projections: per camera one gather of the grid's
+    voxels' pixels and an AND, then the view count. ``grid`` must lie on ``tables.lattice``; a grid
+    that reaches outside it is carved by :func:`carve_hull_numpy`."""
+    lattice = tables.lattice
+    offset = (np.asarray(grid.origin) - np.asarray(lattice.origin)) / lattice.voxel_size
+    start = np.round(offset).astype(np.int64)
+    if not math.isclose(grid.voxel_size, lattice.voxel_size, rel_tol=1e-9) or not np.allclose(offset, start, atol=1e-6):
+        raise InputError(f"carve_hull_tables.grid: expected a grid on the tables' lattice {lattice}, got {grid}")
+    if np.any(start < 0) or np.any(start + np.asarray(grid.shape) > np.asarray(lattice.shape)):
+        return carve_hull_numpy(silhouettes, tables.rig, grid, min_views=min_views)
+    window = tuple(slice(int(s), int(s) + n) for s, n in zip(start, grid.shape))
+    pixels = _with_unseen_pixel(np.asarray(silhouettes).astype(bool))
+    occupied = tables.seen_by[window] >= min_views
+    for c in range(pixels.shape[0]):
+        occupied &= pixels[c][tables.pixels[c][window]]
+    return occupied

@@ -7,27 +7,11 @@ a one-line message and exit code 2; ``--debug`` shows the traceback.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import traceback
 from pathlib import Path
 
-from jaxskel.errors import ConfigError, InputError, JaxskelError
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_repo_module(folder: str, name: str):
-    """A module of the checkout's ``benchmarks/`` or ``experiments/`` folder (editable installs)."""
-    path = REPO_ROOT / folder / f"{name}.py"
-    if not path.is_file():
-        raise InputError(f"{folder}/{name}.py: not found beside the package at {REPO_ROOT}; "
-                         "run jaxskel from a checkout installed with `pip install -e .`")
-    spec = importlib.util.spec_from_file_location(f"jaxskel_{folder}_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+from jaxskel.errors import ConfigError, JaxskelError
 
 
 def _cmd_demo(args) -> int:
@@ -38,7 +22,8 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    runner = load_repo_module("experiments", "run_config")
+    from jaxskel import experiment as runner
+
     try:
         runner.run_config(Path(args.config), overrides=args.set or [], out_dir=None if args.out is None else Path(args.out),
                           scheduler=args.scheduler, workers=args.workers, progress=not args.quiet)
@@ -63,7 +48,8 @@ def _cmd_estimate(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    bench = load_repo_module("benchmarks", "run_all")
+    from jaxskel import bench
+
     bench.main(out=None if args.out is None else Path(args.out), quick=args.quick, stages=args.stages)
     return 0
 

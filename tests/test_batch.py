@@ -22,9 +22,9 @@ SMALL = ["data.sequences=[02_01, 16_11]", "data.frame_step=50", "data.max_frames
 
 
 def _runner():
-    from jaxskel.cli import load_repo_module
+    from jaxskel import experiment
 
-    return load_repo_module("experiments", "run_config")
+    return experiment
 
 
 def _recompute(frames_csv: Path) -> dict:

@@ -217,6 +217,43 @@ def test_full_silhouettes_give_the_full_grid_where_cameras_see():
         assert np.all((occupancy == (seen_by >= min_views)) | ambiguous)
 
 
+def test_precomputed_pixel_tables_carve_the_reference_voxels():
+    """The NumPy peer with tables built once per rig equals the reference that projects every voxel
+    (but for voxels on a pixel border: the two compute voxel centres from different origins, equal
+    to within float64 rounding), on grids placed by carve_frame (built-in walk, ring rig) and on a
+    grid reaching past the tables (carved by the reference itself)."""
+    from jaxskel.builtin import builtin_motion, builtin_skeleton
+    from jaxskel.mocap import forward_kinematics
+    from jaxskel.render import render_silhouettes
+
+    rig = camera.ring_rig(n_cameras=6, width=160, height=120)
+    carver = carve.make_carver(rig, (32, 32, 48), 0.04)
+    lattice = carve.placement_lattice(carver)
+    tables = carve.pixel_tables(rig, lattice)
+    assert tables.pixels.shape == (6, *lattice.shape) and tables.seen_by.max() <= 6
+    positions, names = forward_kinematics(builtin_skeleton(), builtin_motion(seconds=2.0, fps=10.0))
+    for points in positions[::7]:
+        silhouettes = render_silhouettes(rig, points, names)
+        grid = carve.carve_frame(silhouettes, carver).grid
+        for min_views in (2, 6):
+            peer = carve.carve_hull_tables(silhouettes, tables, grid, min_views=min_views)
+            assert assert_matches_reference(peer, silhouettes, rig, grid, min_views).any()
+    beyond = grid.with_origin(np.asarray(lattice.origin) + (np.asarray(lattice.shape) - 8) * lattice.voxel_size)
+    np.testing.assert_array_equal(carve.carve_hull_tables(silhouettes, tables, beyond), carve.carve_hull_numpy(silhouettes, rig, beyond))
+    with pytest.raises(InputError, match="lattice"):
+        carve.carve_hull_tables(silhouettes, tables, grid.with_origin(np.asarray(grid.origin) + 0.01))
+
+
+def test_carve_hull_caches_carvers_by_the_rig_s_values():
+    rig = camera.ring_rig(n_cameras=4, width=64, height=48)
+    same = camera.ring_rig(n_cameras=4, width=64, height=48)  # an equal rig, another object
+    grid = GridSpec(shape=(16, 16, 16), voxel_size=0.1, origin=(-0.8, -0.8, 0.0))
+    assert same is not rig
+    assert carve._cached_carver(rig, grid.shape, grid.voxel_size, 2) is carve._cached_carver(same, grid.shape, grid.voxel_size, 2)
+    other = camera.ring_rig(n_cameras=4, width=64, height=48, radius=4.0)
+    assert carve._cached_carver(other, grid.shape, grid.voxel_size, 2) is not carve._cached_carver(rig, grid.shape, grid.voxel_size, 2)
+
+
 # --------------------------------------------------------------------------------------------
 # Placement from the silhouettes
 # --------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from jaxskel.graph import PaddedGraph
 from jaxskel.skeleton import BONES, END_JOINTS, JOINT_INDEX, JOINTS, LABELLED_JOINTS, Template
 
 # ------------------------------------------------------------------------------------------------
-# Synthetic body graphs (also used by benchmarks/bench_match.py)
+# Synthetic body graphs (also used by jaxskel/bench/match.py)
 
 # A plausible adult (1.75 m) in a rest pose, z up, facing +x, the subject's left at +y.
 ADULT_REST = {
@@ -864,19 +864,18 @@ def test_one_compilation_for_a_sequence():
 
 
 # ------------------------------------------------------------------------------------------------
-# Scooped voxel bodies (scoop.py on the synthetic volumes of benchmarks/bench_scoop.py)
+# Scooped voxel bodies (scoop.py on the synthetic volumes of jaxskel/bench/scoop.py)
 
 
 def _scooped_body(pose, yaw_deg):
     """A pruned scooped graph of a synthetic voxel body and its landmarks (head top, hand and foot
     tips). The painter puts the subject's left at +x and the toes at +y, a mirror image in a z-up
     right-handed world; the volume is mirrored in x here so that the body is anatomically right."""
-    from jaxskel.cli import load_repo_module
-    from jaxskel.prune import prune_graph
+    from jaxskel.bench import scoop as bench
+    from jaxskel.graph import prune_graph
     from jaxskel.grid import GridSpec
     from jaxskel.scoop import scoop_skeleton
 
-    bench = load_repo_module("benchmarks", "bench_scoop")
     grid = GridSpec()
     occupancy, landmarks = bench.synthetic_body(pose, grid, np.deg2rad(yaw_deg))
     mirror_x = 2 * grid.origin[0] + grid.shape[0] * grid.voxel_size
@@ -987,7 +986,7 @@ def scooped_cmu(cmu_dir):
 
     from jaxskel import batch, carve, pipeline, render, scoop, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
-    from jaxskel.prune import prune_graph
+    from jaxskel.graph import prune_graph
 
     config = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=("13_29",)))
     skel, positions, names = batch.load_sequence("cmu", "13_29", str(cmu_dir), 4.0)
@@ -1097,7 +1096,7 @@ def test_labelling_accuracy_scoring_rules():
     """experiments/labelling_accuracy.py's definitions on a hand-made frame: a label is right within
     10 cm of its joint; ignoring sides, within 10 cm of its mirror joint too; -1 is wrong; a frame
     is reachable when every end joint has an end node within 10 cm."""
-    from jaxskel.cli import load_repo_module
+    from _repo import load_repo_module
 
     experiment = load_repo_module("experiments", "labelling_accuracy")
     truth = np.array([ADULT_REST[j] for j in JOINTS])
@@ -1130,7 +1129,7 @@ def test_labelling_accuracy_bound_before_pruning(cmu_dir):
     for. Pruning only removes end nodes, so a joint reachable in the pruned graph (the head aside,
     which the pipeline moves to its crown) is reachable before it; the two frames of a punch below
     show a hand the hull has lost and one that pruning has lost."""
-    from jaxskel.cli import load_repo_module
+    from _repo import load_repo_module
 
     experiment = load_repo_module("experiments", "labelling_accuracy")
     result = experiment.run(step=300, sequences=["16_11"], cmu_dir=cmu_dir, progress=False, n_cameras=8)
@@ -1159,7 +1158,7 @@ def test_hull_variants_counts_voxels_outside_every_bone():
     """experiments/hull_variants.py's measure against a hand-made hull: points on the bones, and
     within a bone's radius plus the margin, are explained; a point beyond that, or far from the
     body, is not."""
-    from jaxskel.cli import load_repo_module
+    from _repo import load_repo_module
 
     study = load_repo_module("experiments", "hull_variants")
     joints = np.array([ADULT_REST[j] for j in JOINTS])

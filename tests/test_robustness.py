@@ -585,12 +585,9 @@ def test_labels_are_distinct_end_nodes_on_random_trees(adult_descriptors, seed, 
 
 
 def _bench_scoop():
-    import importlib.util
+    from jaxskel.bench import scoop
 
-    spec = importlib.util.spec_from_file_location("_bench_scoop_robustness", REPO / "benchmarks" / "bench_scoop.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return scoop
 
 
 @pytest.fixture(scope="module")
@@ -602,11 +599,11 @@ def bench_scoop():
 @given(pose=st.sampled_from(["t", "walk", "loop"]), yaw=st.floats(0.0, 2 * np.pi), thicken=st.floats(0.0, 0.03),
        holes=st.floats(0.0, 0.3), seed=st.integers(0, 2**31 - 1))
 def test_labels_are_distinct_end_nodes_on_scooped_bodies(adult_descriptors, bench_scoop, pose, yaw, thicken, holes, seed):
-    """Synthetic voxel bodies (benchmarks/bench_scoop.py), turned and thickened at random, with a
+    """Synthetic voxel bodies (jaxskel/bench/scoop.py), turned and thickened at random, with a
     fraction ``holes`` of their surface voxels removed, scooped and pruned as the pipeline does."""
     import dataclasses
 
-    from jaxskel.prune import prune_graph
+    from jaxskel.graph import prune_graph
     from jaxskel.scoop import scoop_skeleton
 
     grid = GridSpec()

@@ -10,26 +10,31 @@ Scooping, matching and fitting take the carved hulls of real CMU frames when the
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from jaxskel.errors import InputError
+
 STAGES = ("render", "carve", "scoop", "match", "fit", "pipeline")
 # The paper's §4.5 figures (GTX 280 for carving, one i7 thread for the rest), for the table.
 PAPER_MS = {"carve": 10.0, "scoop": 6.0, "fit": 1.0, "pipeline": 1000 / 30}
 
 
 def _module(stage: str):
-    path = HERE / f"bench_{stage}.py"
-    spec = importlib.util.spec_from_file_location(f"jaxskel_bench_{stage}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module(f"jaxskel.bench.{stage}")
+
+
+def check_stages(stages) -> list[str]:
+    """The chosen stages in the table's order (all when none are named); an unknown name is an
+    :class:`~jaxskel.errors.InputError` naming it and the valid ones, raised before any work."""
+    unknown = [s for s in stages or () if s not in STAGES]
+    if unknown:
+        raise InputError(f"bench --stages: unknown stage{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
+                         f"(valid: {', '.join(STAGES)})")
+    return [s for s in STAGES if not stages or s in stages]
 
 
 def _inputs(stage: str) -> dict:
@@ -43,11 +48,11 @@ def _inputs(stage: str) -> dict:
 
 
 def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
+    chosen = check_stages(stages)
     import jax
 
     from jaxskel import threads
 
-    chosen = [s for s in STAGES if not stages or s in stages]
     # The CPUs the process may use size XLA's CPU thread pool (``jaxskel --cpus N bench``).
     report = {"device": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
               "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "cpus": list(threads.available_cpus()),
@@ -81,14 +86,3 @@ def format_table(report: dict) -> str:
                 paper = PAPER_MS.get(stage) if key in ("jaxskel_ms", "ms_per_frame") else None
                 lines.append(f"{stage:<10} {key:<16} {value:>10.3f}   {'' if paper is None else f'{paper:.1f} ms'}")
     return "\n".join(lines)
-
-
-if __name__ == "__main__":
-    import argparse
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--stages", nargs="*")
-    args = parser.parse_args()
-    main(out=None if args.out is None else Path(args.out), quick=args.quick, stages=args.stages)

@@ -14,22 +14,23 @@ medians, never means):
 - ``solvers``: each optimistix solver (Levenberg-Marquardt with Cholesky normal equations or QR,
   Gauss-Newton, dogleg): ms per frame, median steps, frames with a joint more than 5 cm off, median error.
 - ``scipy_lm_ms``: peer, SciPy's MINPACK Levenberg-Marquardt (``least_squares(method="lm")``) on the
-  same residuals (jitted JAX residual and Jacobian called from SciPy).
+  same residuals (jitted JAX residual and Jacobian called from SciPy) at the same tolerances
+  (:func:`scipy_tolerances`: ``FitParams.rtol`` as ``xtol`` and ``ftol``); ``scipy_lm`` holds its
+  tolerances, accuracy (as ``solvers``') and median function / Jacobian evaluations.
 - ``cmu``, with ``--source cmu`` (needs the CMU data): the same fit on what the pipeline hands it on
-  real frames, two of each Table 1 sequence (the paper's 10-camera ring, the NumPy reference carve,
+  real frames, two of each Table 1 sequence (the paper's 10-camera ring, the carve on a grid centred under the root,
   scoop, prune, match with the pipeline's options, the initialisation from the labels): ``ms``
   (:func:`jaxskel.fit.fit_skeleton` with the pipeline's ``FitParams``), ``init_ms``, median
   ``n_steps`` and ``median_error_mm`` against the mocap joints. Real graphs are noisier than the
   synthetic ones and their fits take more steps.
 
-Run ``python benchmarks/bench_fit.py [--quick] [--source synthetic|cmu] [--out FILE]``.
+Run ``jaxskel bench --stages fit`` or ``python -m jaxskel.bench.fit [--quick] [--source synthetic|cmu] [--out FILE]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -37,10 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from jaxskel import fit  # noqa: E402
-from jaxskel.skeleton import Template, random_pose, symmetric_template  # noqa: E402
+from jaxskel import fit
+from jaxskel.skeleton import Template, random_pose, symmetric_template
 
 # A frame counts as failed when a joint is farther than this from the truth: with 1 cm of jitter on
 # the graph's nodes the fitted joints are off by ~1 cm (median) and up to ~3 cm, so this flags wrong
@@ -101,43 +100,73 @@ def _accuracy(results, poses):
     }
 
 
-def _scipy_peer(template, graphs, labelled, inits, n_frames: int):
-    """SciPy's MINPACK LM on the same residuals (jitted residual and Jacobian, fixed candidates):
-    returns ``fn(i)`` solving frame i."""
+def scipy_tolerances(params: fit.FitParams) -> dict:
+    """``scipy.optimize.least_squares`` tolerances for the termination of ``params``.
+
+    optimistix stops after a step that changed every parameter by less than ``atol + rtol * |y|``
+    and every residual by less than ``atol + rtol * |r|`` (both; ``atol`` scaled as the solve
+    scales residuals). SciPy stops when the step is small relative to the parameters,
+    ``|dx| < xtol * (xtol + |x|)``, or the cost fell by less than ``ftol`` of itself (either), or
+    the scaled gradient is below ``gtol``. Both relative tests get ``rtol``: the step test is
+    optimistix's parameter test in norm form, and a change of every residual by at most ``rtol`` of
+    itself changes the cost by at most about ``2 rtol`` of itself, so ``ftol = rtol`` is the
+    stricter reading of the residual test. ``gtol`` stays at SciPy's default (optimistix has no
+    gradient test). ``atol`` has no SciPy counterpart; it matters only for values near zero.
+    """
+    rtol = float(params.rtol)
+    return {"xtol": rtol, "ftol": rtol, "gtol": 1e-8}
+
+
+def _scipy_peer(template, graphs, labelled, inits, n_frames: int, params: fit.FitParams | None = None):
+    """SciPy's MINPACK LM on the same residuals (jitted residual and Jacobian, fixed candidates) at
+    the tolerances of ``params`` (:func:`scipy_tolerances`): returns ``fn(i)`` solving frame i, which
+    also records each solve's function and Jacobian evaluations in ``fn.evaluations``."""
     from scipy.optimize import least_squares
 
-    params = fit.FitParams()
+    params = fit.FitParams() if params is None else params
     lengths = jnp.asarray(template.bone_lengths, jnp.float32)
     prepare = jax.jit(lambda g, i, lab: fit._prepare_args(g, lengths, i, lab, jnp.ones(7, bool), params))
     k = params.samples_per_bone
     res_fn = jax.jit(lambda y, a: jnp.concatenate(fit._residual_parts(y, a, k)[2]))
     jac_fn = jax.jit(jax.jacfwd(lambda y, a: jnp.concatenate(fit._residual_parts(y, a, k)[2])))
     setups = [prepare(g, i, lab) for g, i, lab in zip(graphs[:n_frames], inits, labelled)]
+    tolerances = scipy_tolerances(params)
 
     def solve(i):
         args, y0 = setups[i]
         out = least_squares(lambda y: np.asarray(res_fn(y.astype(np.float32), args), np.float64),
                             np.asarray(y0, np.float64), method="lm",
-                            jac=lambda y: np.asarray(jac_fn(y.astype(np.float32), args), np.float64),
-                            xtol=1e-4, ftol=1e-8)
-        return jnp.asarray(out.x)
+                            jac=lambda y: np.asarray(jac_fn(y.astype(np.float32), args), np.float64), **tolerances)
+        solve.evaluations[i] = (int(out.nfev), int(out.njev or 0))
+        return jnp.asarray(out.x, jnp.float32), args
 
+    solve.evaluations = {}
     return solve
+
+
+def _scipy_accuracy(solve, poses, n_frames: int, k: int) -> dict:
+    """The SciPy peer's joints against the truth, and its evaluations, as :func:`_accuracy` reports ours."""
+    errors = []
+    for i in range(n_frames):
+        y, args = solve(i)
+        joints = np.asarray(fit._residual_parts(y, args, k)[0])
+        errors.append(np.linalg.norm(joints - poses[i], axis=1))
+    return {
+        "median_error_mm": 1e3 * float(np.median(np.concatenate(errors))),
+        "failed_frames": int(sum(e.max() > POSE_FAIL_M for e in errors)),
+        "nfev": float(np.median([solve.evaluations[i][0] for i in range(n_frames)])),
+        "njev": float(np.median([solve.evaluations[i][1] for i in range(n_frames)])),
+    }
 
 
 def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
     ``init``, ``labelled``, ``mask``, ``left_axis``, ``shoulder_axis``, mocap ``truth``), for frames
     labelled ``ok``."""
-    import importlib.util
-
     from jaxskel import datasets, match, mocap, pipeline, skeleton
+    from jaxskel.bench import scoop as bench_scoop
     from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
-
-    spec = importlib.util.spec_from_file_location("_scoop_bench", Path(__file__).resolve().parent / "bench_scoop.py")
-    bench_scoop = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench_scoop)
 
     options = pipeline.PipelineOptions()
     out = []
@@ -218,8 +247,8 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
     }
     for name, prm in variants.items():
         fns[name] = lambda i, prm=prm: fit.fit_joints(graphs[i], lengths, inits[i], labelled[i], mask, prm)
-    if not quick:
-        fns["scipy_lm"] = _scipy_peer(template, graphs, labelled, inits, n_frames)
+    scipy_lm = _scipy_peer(template, graphs, labelled, inits, n_frames)
+    fns["scipy_lm"] = lambda i: scipy_lm(i)[0]
     frame_ms = _frames_ms(fns, n_frames, reps)
 
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *graphs)
@@ -249,8 +278,9 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
         "solvers": solvers,
         "device": jax.devices()[0].device_kind,
     }
-    if "scipy_lm" in frame_ms:
-        out["scipy_lm_ms"] = frame_ms["scipy_lm"]
+    out["scipy_lm_ms"] = frame_ms["scipy_lm"]
+    out["scipy_lm"] = {"ms": frame_ms["scipy_lm"], **scipy_tolerances(fit.FitParams()),
+                       **_scipy_accuracy(scipy_lm, poses, n_frames, fit.FitParams().samples_per_bone)}
     if source == "cmu":
         out["cmu"] = run_cmu(quick)
     return out

@@ -3,7 +3,7 @@
 Input (``--source``): ``synthetic`` (default), a posed body graph sampled along the bones of an
 adult template (nodes every ~3 cm, 5 mm noise, two spurious branches; ~160 nodes padded to 256),
 the graph the tests use; or ``cmu``, the pruned scooped graphs of one carved frame of each Table 1
-sequence (:func:`bench_scoop.cmu_hulls`, needs the CMU data; ~45 nodes, padded to 64 rows as the
+sequence (:func:`jaxskel.bench.scoop.cmu_hulls`, needs the CMU data; ~45 nodes, padded to 64 rows as the
 pipeline pads them), timed in turn. Everything is timed
 after compilation, one call at a time, and reported as medians.
 
@@ -21,7 +21,7 @@ after compilation, one call at a time, and reported as medians.
 - ``dtw_dtaidistance_us``: the same DTW in dtaidistance's C library (``distance_fast``,
   ``inner_dist="euclidean"``: the same recurrence and cost |a - b|).
 
-Run: ``python benchmarks/bench_match.py [--quick] [--source synthetic|cmu] [--out FILE]``.
+Run: ``jaxskel bench --stages match`` or ``python -m jaxskel.bench.match [--quick] [--source synthetic|cmu] [--out FILE]``.
 """
 
 from __future__ import annotations
@@ -29,18 +29,25 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+# The checkout holding the package (an editable install): its tests/ generate the synthetic graphs.
+CHECKOUT = Path(__file__).resolve().parents[2]
 
 
 def _test_helpers():
-    """The synthetic body graphs of tests/test_match.py (one generator for tests and benchmark)."""
-    spec = importlib.util.spec_from_file_location("_match_test_helpers", ROOT / "tests" / "test_match.py")
+    """The synthetic body graphs of the checkout's tests/test_match.py (one generator for tests and
+    benchmark); an installed package without the checkout benchmarks CMU frames only."""
+    from jaxskel.errors import InputError
+
+    path = CHECKOUT / "tests" / "test_match.py"
+    if not path.is_file():
+        raise InputError(f"bench match: the synthetic graphs come from the checkout's tests/test_match.py, not found at "
+                         f"{path}; run from a checkout, or with the CMU data in $JAXSKEL_DATA (then CMU frames are used)")
+    spec = importlib.util.spec_from_file_location("_match_test_helpers", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -72,11 +79,8 @@ def _cmu_graphs():
     per Table 1 sequence."""
     import dataclasses
 
-    spec = importlib.util.spec_from_file_location("_scoop_bench", ROOT / "benchmarks" / "bench_scoop.py")
-    bench_scoop = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench_scoop
-    spec.loader.exec_module(bench_scoop)
     from jaxskel import datasets, match, mocap, pipeline, scoop, skeleton
+    from jaxskel.bench import scoop as bench_scoop
     from jaxskel.prune import prune_graph
 
     options = pipeline.PipelineOptions()
@@ -106,28 +110,85 @@ def _median_us_cycled(fns: dict, inputs: list, repeats: int) -> dict:
     return {k: float(np.median(v) * 1e6) for k, v in times.items()}
 
 
-def run(quick: bool = False, source: str = "synthetic") -> dict:
-    """Time the labelling of one frame and one DTW; returns the stage's JSON entry (medians)."""
+def _inputs(source: str) -> list:
+    """(name, padded graph, template descriptors) of the frames to label."""
+    from jaxskel import match
+
+    if source == "synthetic":
+        helpers = _test_helpers()
+        template = helpers.adult_template()
+        graph, _ = helpers.body_graph(template, np.random.default_rng(0), jitter=0.005, spurious=2)
+        return [("synthetic", graph, match.template_descriptors(template))]
+    if source == "cmu":
+        return _cmu_graphs()
+    raise ValueError(f"run: source must be 'synthetic' or 'cmu', got {source!r}")
+
+
+def _stage_us(graph, td, options, repeats: int) -> tuple:
+    """(median microseconds of the default labelling's parts as label_graph runs them, on one frame; its geodesics)."""
     import jax
+
+    from jaxskel import match
+
+    param = float(options.cost_param)
+
+    def stage_one():
+        return match._stage_one_jit(graph, td, options.max_end_nodes, options.root_always_end,
+                                    options.normalize_scale, options.cost, param, None, options.head_candidates)
+
+    geo, _, packed = stage_one()
+    count = int(geo.count)
+    costs = np.asarray(packed[: options.max_end_nodes * 5], np.float64).reshape(-1, 5)[:count]
+    costs = np.where(costs < 0, np.inf, costs)
+    matrix = np.asarray(geo.end_matrix, np.float32)
+    assign = np.asarray(match._hungarian(costs, count, 0)[0], np.int32)
+    c_matrix = match._cost_matrix_jit
+    c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)
+    c_us = _median_us(lambda: jax.block_until_ready(c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)),
+                      repeats)
+    return {
+        "stage_geodesics_and_C_us": _median_us(lambda: jax.block_until_ready(stage_one()), repeats),
+        "stage_hungarian_us": _median_us(lambda: match._hungarian(costs, count, 0), repeats),
+        "stage_rescaled_us": _median_us(lambda: jax.block_until_ready(match._rescaled_jit(
+            matrix, np.int32(count), td.rows, np.float32(1.05), options.cost, param, None)), repeats),
+        "stage_sides_and_interior_us": _median_us(lambda: jax.block_until_ready(match._stage_three_packed_jit(
+            graph, geo, td, np.float32(1.0), assign, options.left_right, options.arm_axis, options.arm_anchor)), repeats),
+        "cost_matrix_us": c_us,
+        "dtw_in_c_matrix_us": c_us / (options.max_end_nodes * 5),
+    }, geo
+
+
+def _dtw_us(geo, td, repeats: int) -> dict:
+    """One DTW, the head's row of D (all end nodes) against the template's HandL row: JAX, NumPy,
+    dtaidistance."""
     import jax.numpy as jnp
     from dtaidistance import dtw as dtai
 
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
     from jaxskel import match
 
-    helpers = _test_helpers()
+    count = int(geo.count)
+    a = np.asarray(geo.end_matrix, np.float64)[1, :count].copy()
+    b = np.asarray(td.rows, np.float64)[1].copy()
+    a32, b32 = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    match.dtw_cost(a32, b32)
+    return {
+        "dtw_jax_us": _median_us(lambda: match.dtw_cost(a32, b32).block_until_ready(), repeats),
+        "dtw_numpy_us": _median_us(lambda: _dtw_numpy(a, b), repeats),
+        "dtw_dtaidistance_us": _median_us(lambda: dtai.distance_fast(a, b, inner_dist="euclidean"), repeats),
+        "dtw_lengths": [int(a.size), int(b.size)],
+        "dtw_results_agree": bool(abs(float(match.dtw_cost(a32, b32)) - _dtw_numpy(a, b)) < 1e-4),
+    }
+
+
+def run(quick: bool = False, source: str = "synthetic") -> dict:
+    """Time the labelling of one frame and one DTW; returns the stage's JSON entry (medians)."""
+    import jax
+
+    from jaxskel import match
+
     repeats = 50 if quick else 300
     options = match.MatchOptions()
-    if source == "synthetic":
-        template = helpers.adult_template()
-        graph, _ = helpers.body_graph(template, np.random.default_rng(0), jitter=0.005, spurious=2)
-        inputs = [("synthetic", graph, match.template_descriptors(template))]
-    elif source == "cmu":
-        inputs = _cmu_graphs()
-    else:
-        raise ValueError(f"run: source must be 'synthetic' or 'cmu', got {source!r}")
-
+    inputs = _inputs(source)
     frames = [(g, td) for _, g, td in inputs]
     whole = _median_us_cycled({
         "default": lambda g, td: match.label_graph(g, td, options),
@@ -135,64 +196,18 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
     }, frames, repeats)
     graph, td = frames[0]
     labels = match.label_graph(graph, td, options)
-
-    # The parts, as label_graph runs them (on the first input).
-    gamma = None
-    param = float(options.cost_param)
-    n_hyp = options.head_candidates
-
-    def stage_one():
-        return match._stage_one_jit(graph, td, options.max_end_nodes, options.root_always_end,
-                                    options.normalize_scale, options.cost, param, gamma, n_hyp)
-
-    geo, _, packed = stage_one()
-    stage_one_us = _median_us(lambda: jax.block_until_ready(stage_one()), repeats)
-    count = int(geo.count)
-    costs = np.asarray(packed[: options.max_end_nodes * 5], np.float64).reshape(-1, 5)[:count]
-    costs = np.where(costs < 0, np.inf, costs)
-    hungarian_us = _median_us(lambda: match._hungarian(costs, count, 0), repeats)
-    matrix = np.asarray(geo.end_matrix, np.float32)
-    rescaled_us = _median_us(lambda: jax.block_until_ready(match._rescaled_jit(
-        matrix, np.int32(count), td.rows, np.float32(1.05), options.cost, param, gamma)), repeats)
-    assign, _ = match._hungarian(costs, count, 0)
-    assign = np.asarray(assign, np.int32)
-    stage_three_us = _median_us(lambda: jax.block_until_ready(match._stage_three_packed_jit(
-        graph, geo, td, np.float32(1.0), assign, options.left_right, options.arm_axis, options.arm_anchor)), repeats)
-    c_matrix = match._cost_matrix_jit
-    end_matrix, rows = geo.end_matrix, td.rows
-    c_matrix(end_matrix, geo.count, rows, "abs", param, None)
-    c_us = _median_us(lambda: jax.block_until_ready(c_matrix(end_matrix, geo.count, rows, "abs", param, None)), repeats)
-
-    # One DTW: the head's row of D (all end nodes) against the template's HandL row.
-    a = np.asarray(geo.end_matrix, np.float64)[1, :count].copy()
-    b = np.asarray(td.rows, np.float64)[1].copy()
-    a32, b32 = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
-    match.dtw_cost(a32, b32)
-    dtw_jax_us = _median_us(lambda: match.dtw_cost(a32, b32).block_until_ready(), repeats)
-    dtw_numpy_us = _median_us(lambda: _dtw_numpy(a, b), repeats)
-    dtw_dtai_us = _median_us(lambda: dtai.distance_fast(a, b, inner_dist="euclidean"), repeats)
-    agree = abs(float(match.dtw_cost(a32, b32)) - _dtw_numpy(a, b)) < 1e-4
-
+    stages, geo = _stage_us(graph, td, options, repeats)
     return {
         "jaxskel_ms": whole["default"] / 1e3,
         "paper_options_ms": whole["paper"] / 1e3,
-        "stage_geodesics_and_C_us": stage_one_us,
-        "stage_hungarian_us": hungarian_us,
-        "stage_rescaled_us": rescaled_us,
-        "stage_sides_and_interior_us": stage_three_us,
-        "cost_matrix_us": c_us,
-        "dtw_in_c_matrix_us": c_us / (options.max_end_nodes * 5),
-        "dtw_jax_us": dtw_jax_us,
-        "dtw_numpy_us": dtw_numpy_us,
-        "dtw_dtaidistance_us": dtw_dtai_us,
-        "dtw_lengths": [int(a.size), int(b.size)],
-        "dtw_results_agree": bool(agree),
+        **stages,
+        **_dtw_us(geo, td, repeats),
         "source": source,
         "inputs": [name for name, _, _ in inputs],
         "graph_nodes": int(np.sum(np.asarray(graph.mask))),
         "padded_nodes": int(graph.mask.shape[0]),
         "end_nodes": int(labels.num_end_nodes),
-        "head_candidates": n_hyp,
+        "head_candidates": options.head_candidates,
         "status": labels.status,
         "repeats": repeats,
         "device": str(jax.devices()[0]),

@@ -7,7 +7,7 @@ stream, one frame at a time.
 Reports the median total and the median of each stage. Falls back to the built-in walk, and says so,
 when the CMU data are not there.
 
-    python benchmarks/bench_pipeline.py [--quick] [--out FILE]
+    jaxskel bench --stages pipeline    (or python -m jaxskel.bench.pipeline [--quick] [--out FILE])
 """
 
 from __future__ import annotations

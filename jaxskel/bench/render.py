@@ -7,22 +7,18 @@ same input in the same process: the generic point-in-polygon rasteriser (the one
 with distortion) applied to the same pinhole cameras. Trimesh ray casting is not run as a peer: at
 about 1 ms per ray it would take over an hour per frame.
 
-    python benchmarks/bench_render.py [--quick] [--out FILE]
+    jaxskel bench --stages render    (or python -m jaxskel.bench.render [--quick] [--out FILE])
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import machine, median_ms, write_json  # noqa: E402
-
 from jaxskel import render
+from jaxskel.bench.timing import machine, median_ms, write_json
 from jaxskel.body import BodyShape, body_polytopes
 from jaxskel.builtin import builtin_motion, builtin_skeleton
 from jaxskel.camera import ring_rig

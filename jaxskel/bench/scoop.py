@@ -6,7 +6,7 @@ ellipsoid head, torso and pelvis, capsule limbs, in a T pose, a walking pose and
 the hip) on the paper's grid (96 x 96 x 128 voxels of 15 mm), 20-40k occupied voxels each. The tests
 use the same generator.
 
-    python benchmarks/bench_scoop.py [--quick] [--source synthetic|cmu] [--out FILE]
+    jaxskel bench --stages scoop    (or python -m jaxskel.bench.scoop [--quick] [--source synthetic|cmu] [--out FILE])
 
 ``run(quick)`` returns ``{"jaxskel_ms", "kimimaro_ms", "skimage_ms", "n_voxels", ...}``: medians in ms
 per frame over all volumes and repetitions. ``jaxskel_ms`` is ``scoop_skeleton`` plus ``prune_graph``
@@ -168,7 +168,7 @@ VOLUMES = (("t", 45.0), ("walk", 0.0), ("walk", 60.0), ("loop", 45.0))
 
 def cmu_hulls(n_per_sequence: int = 1, sequences=None):
     """Carved hulls of CMU frames: exact silhouettes of jaxskel's body from the default 10-camera ring,
-    carved with the NumPy reference carve on the paper's grid centred under the subject (benchmark
+    carved (:func:`jaxskel.carve.carve_hull`) on the paper's grid centred under the subject (benchmark
     input only: the grid is placed from the mocap root). Needs the CMU data (``JAXSKEL_DATA``).
     Returns ``[(name, occupancy, grid)]``."""
     from jaxskel import datasets, mocap
@@ -184,14 +184,14 @@ def cmu_hulls(n_per_sequence: int = 1, sequences=None):
 
 def carved_frame(points, names):
     """One mocap frame's hull as the benchmarks carve it: exact silhouettes from the default
-    10-camera ring centred on the root, the NumPy reference carve on the paper's grid centred under
-    the root. Returns ``(occupancy, grid)``."""
+    10-camera ring centred on the root, carved by :func:`jaxskel.carve.carve_hull` on the paper's
+    grid centred under the root. Returns ``(occupancy, grid)`` (NumPy)."""
     from jaxskel import camera, carve, render
 
     root = points[0, :2]
     rig = camera.ring_rig(center_xy=tuple(root), target=(float(root[0]), float(root[1]), camera.RING_TARGET[2]))
     grid = GridSpec().centered_at(root, 0.0)
-    return carve.carve_hull_numpy(render.render_silhouettes(rig, points, names), rig, grid), grid
+    return np.asarray(carve.carve_hull(render.render_silhouettes(rig, points, names), rig, grid)), grid
 
 
 # ----------------------------------------------------------------------------- timing
