@@ -6,7 +6,7 @@ This study asks whether the carved hull itself can tell: for every ``--step``-th
 Table 1 sequence (10 cameras, the pipeline's defaults) it
 
 1. prunes the scooped graph to six end nodes instead of five, and makes one variant per droppable
-   end branch (:func:`jaxskel.graph.drop_branch`); the pipeline's own five-end graph is variant 0;
+   end branch (:func:`jaxskel.prune.drop_branch`); the pipeline's own five-end graph is variant 0;
 2. labels each variant and fits the skeleton to it, as :class:`jaxskel.pipeline.PoseEstimator`
    does (the head at its crown, the fit with the template's bone lengths);
 3. counts the hull's voxels that lie more than ``MARGIN`` outside every bone's capsule (the
@@ -62,7 +62,7 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
     from jaxskel.errors import InputError
-    from jaxskel.graph import drop_branch, prune_graph
+    from jaxskel.prune import drop_branch, prune_graph
 
     from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
     cmu_dir = datasets.cmu_dir()

@@ -872,7 +872,7 @@ def _scooped_body(pose, yaw_deg):
     tips). The painter puts the subject's left at +x and the toes at +y, a mirror image in a z-up
     right-handed world; the volume is mirrored in x here so that the body is anatomically right."""
     from jaxskel.bench import scoop as bench
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
     from jaxskel.grid import GridSpec
     from jaxskel.scoop import scoop_skeleton
 
@@ -986,7 +986,7 @@ def scooped_cmu(cmu_dir):
 
     from jaxskel import batch, carve, pipeline, render, scoop, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
 
     config = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=("13_29",)))
     skel, positions, names = batch.load_sequence("cmu", "13_29", str(cmu_dir), 4.0)

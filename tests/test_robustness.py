@@ -603,7 +603,7 @@ def test_labels_are_distinct_end_nodes_on_scooped_bodies(adult_descriptors, benc
     fraction ``holes`` of their surface voxels removed, scooped and pruned as the pipeline does."""
     import dataclasses
 
-    from jaxskel.graph import prune_graph
+    from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
 
     grid = GridSpec()

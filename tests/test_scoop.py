@@ -13,8 +13,9 @@ from skimage.measure import euler_number
 
 from jaxskel.bench import scoop as bench
 from jaxskel.errors import InputError
-from jaxskel.graph import PRUNE_CUT_GAP, SkeletalGraph, cut_gaps, prune_graph, voxel_contacts
+from jaxskel.graph import SkeletalGraph
 from jaxskel.grid import GridSpec
+from jaxskel.prune import PRUNE_CUT_GAP, cut_gaps, prune_graph, voxel_contacts
 from jaxskel.scoop import STATUS_DISCONNECTED, STATUS_EMPTY, STATUS_OK, ScoopParams, head_crown, scoop_skeleton
 
 GRID = GridSpec()  # the paper's grid: 96 x 96 x 128 voxels of 15 mm
