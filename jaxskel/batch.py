@@ -95,13 +95,13 @@ def evaluated_frames(config: ExperimentConfig, n_frames: int) -> tuple[int, ...]
 
 def sequence_rig(config: ExperimentConfig, positions: np.ndarray):
     """The sequence's fixed rig: a rig file, or a ring centred on the middle of the root's path."""
-    from jaxskel import camera
+    from jaxskel import calib, camera
 
     rc = config.rig
     if rc.file is not None:
         if not Path(rc.file).is_file():
             raise ConfigError(f"rig file not found: {rc.file}", key="rig.file")
-        return camera.load_rig(rc.file).subset(rc.n_cameras) if rc.n_cameras else camera.load_rig(rc.file)
+        return calib.load_rig(rc.file).subset(rc.n_cameras) if rc.n_cameras else calib.load_rig(rc.file)
     root_xy = positions[:, 0, :2]
     center = (root_xy.min(0) + root_xy.max(0)) / 2
     reach = float(np.max(np.linalg.norm(root_xy - center, axis=1))) if len(root_xy) else 0.0

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxskel import camera, viz
+from jaxskel import calib, camera, viz
 from jaxskel.errors import InputError, ParseError
 from jaxskel.skeleton import JOINT_INDEX, JOINTS, Template
 
@@ -30,9 +30,9 @@ def load_rig_any(path: Path, up_axis: str = "z") -> camera.Rig:
     """A rig YAML file, or a folder of OpenCV calibrations (``up_axis`` says which of its axes is up)."""
     path = Path(path)
     if path.is_dir():
-        return camera.load_opencv_rig(path, up_axis=up_axis)
+        return calib.load_opencv_rig(path, up_axis=up_axis)
     if path.is_file():
-        return camera.load_rig(path)
+        return calib.load_rig(path)
     raise InputError(f"--rig: expected a rig YAML file or a folder of <camera>/config.xml, got {path} (not found)")
 
 

@@ -198,7 +198,7 @@ def random_pose(
     is turned about z at random and, with ``floor_shift`` > 0, its pelvis moved on the floor by a
     normal offset of that standard deviation (metres).
     """
-    from jaxskel.camera import rodrigues
+    from jaxskel.calib import rodrigues
 
     rest, lengths = template.rest_positions, template.bone_lengths
     yaw = rodrigues(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))

@@ -1,15 +1,15 @@
-"""Cameras: projection against an independent formula, undistortion, rigs, YAML and OpenCV XML files."""
+"""Cameras: projection against an independent formula, undistortion, look-at cameras and rigs."""
 
 import math
-import shutil
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from jaxskel import calib
 from jaxskel import camera as cam
-from jaxskel.errors import InputError, ParseError
+from jaxskel.errors import InputError
 
 # Agreement of two float64 projections of the same point: the issue asks for 1e-6 px.
 PROJECTION_TOL_PX = 1e-6
@@ -176,29 +176,6 @@ def test_ring_rig_options():
         cam.ring_rig(heights=())
 
 
-def test_yaml_round_trip_is_exact(tmp_path):
-    rng = np.random.default_rng(2)
-    cameras = list(cam.ring_rig(n_cameras=3).cameras)
-    _, distorted = random_camera(rng)
-    rig = cam.Rig(tuple(cameras + [distorted]))
-    path = cam.save_rig(rig, tmp_path / "rig.yaml")
-    back = cam.load_rig(path)
-    assert back.names == rig.names and back.image_shape == rig.image_shape
-    for a, b in zip(rig.cameras, back.cameras):
-        for field in ("K", "R", "t", "dist"):
-            assert np.array_equal(getattr(a, field), getattr(b, field)), field
-
-
-def test_load_rig_reports_bad_files(tmp_path):
-    path = tmp_path / "bad.yaml"
-    path.write_text("format: jaxskel-rig\nversion: 1\ncameras:\n  - name: a\n    width: 10\n")
-    with pytest.raises(ParseError, match=r"bad\.yaml.*missing key"):
-        cam.load_rig(path)
-    path.write_text("cameras: [")
-    with pytest.raises(ParseError, match="invalid YAML"):
-        cam.load_rig(path)
-
-
 def test_check_in_front_names_the_camera():
     rig = cam.ring_rig(n_cameras=2)
     cam.check_in_front(rig, (0.0, 0.0, 1.0))
@@ -206,103 +183,10 @@ def test_check_in_front_names_the_camera():
         cam.check_in_front(rig, rig.centers[0] * 2)
 
 
-def test_up_axis_rotations_are_proper():
-    axes = {"+x": [1, 0, 0], "-x": [-1, 0, 0], "+y": [0, 1, 0], "-y": [0, -1, 0], "+z": [0, 0, 1], "-z": [0, 0, -1]}
-    for name, up in axes.items():
-        A = cam.up_axis_rotation(name)
-        assert np.linalg.det(A) == pytest.approx(1.0)
-        np.testing.assert_allclose(A @ A.T, np.eye(3), atol=1e-15)
-        np.testing.assert_allclose(A @ up, [0, 0, 1], atol=1e-15)
-    with pytest.raises(InputError, match="up_axis"):
-        cam.up_axis_rotation("w")
-
-
-def test_load_opencv_rig_of_the_real_data(silhouettes_dir):
-    folder = silhouettes_dir / INFOMCV
-    rig = cam.load_opencv_rig(folder)
-    assert rig.names == ("cam1", "cam2", "cam3", "cam4")
-    assert rig.image_shape == (INFOMCV_SIZE[1], INFOMCV_SIZE[0])
-    heights = rig.centers[:, 2]
-    assert np.all((heights > 1.5) & (heights < 2.5)), heights
-    distance = np.linalg.norm(rig.centers, axis=1)  # the README: 4-6 m from the origin
-    assert np.all((distance > 3.5) & (distance < 6.5)), distance
-    # the raw file, read independently: Rodrigues via SciPy, millimetres -> metres, up flipped by
-    # 180 degrees about x
-    import xml.etree.ElementTree as ET
-
-    root = ET.parse(folder / "cam1" / "config.xml").getroot()
-    numbers = lambda tag: np.array(root.find(tag).find("data").text.split(), dtype=float)  # noqa: E731
-    R_file = Rotation.from_rotvec(numbers("Rotation")).as_matrix()
-    t_file = numbers("Translation") / 1000.0
-    c1 = rig.cameras[0]
-    np.testing.assert_allclose(c1.K, numbers("CameraMatrix").reshape(3, 3))
-    np.testing.assert_allclose(c1.dist, numbers("DistortionCoeffs"))
-    np.testing.assert_allclose(c1.t, t_file)
-    np.testing.assert_allclose(c1.R, R_file @ np.diag([1.0, -1.0, -1.0]), atol=1e-12)
-    # a point 1 m above the floor origin projects to the same pixel as the file's (0, 0, -1000 mm)
-    uv_file = independent_projection(c1.K, numbers("Rotation"), t_file, c1.dist, np.array([[0.0, 0.0, -1.0]]))
-    uv, _ = c1.project(np.array([0.0, 0.0, 1.0]))
-    np.testing.assert_allclose(uv, uv_file[0], atol=PROJECTION_TOL_PX)
-
-
-def _copy_without(source, target, tag=None):
-    import xml.etree.ElementTree as ET
-
-    tree = ET.parse(source)
-    if tag is not None:
-        root = tree.getroot()
-        root.remove(root.find(tag))
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tree.write(target)
-    return target
-
-
-def test_xml_without_camera_matrix_names_file_and_node(silhouettes_dir, tmp_path):
-    bad = _copy_without(silhouettes_dir / INFOMCV / "cam1" / "config.xml", tmp_path / "camX" / "config.xml", "CameraMatrix")
-    with pytest.raises(ParseError, match="CameraMatrix") as info:
-        cam.load_opencv_camera(bad, image_size=INFOMCV_SIZE)
-    assert str(bad) in str(info.value)
-    with pytest.raises(ParseError, match="CameraMatrix"):
-        cam.load_opencv_rig(tmp_path, image_size=INFOMCV_SIZE)
-
-
-def test_xml_image_size_from_argument_or_folder_image(silhouettes_dir, tmp_path):
-    source = silhouettes_dir / INFOMCV / "cam2"
-    config = _copy_without(source / "config.xml", tmp_path / "a" / "config.xml")
-    with pytest.raises(ParseError, match="image_width"):
-        cam.load_opencv_camera(config)
-    c = cam.load_opencv_camera(config, image_size=INFOMCV_SIZE)
-    assert (c.width, c.height, c.name) == (*INFOMCV_SIZE, "a")
-    shutil.copy(source / "background_frame0000.png", tmp_path / "a")
-    rig = cam.load_opencv_rig(tmp_path)
-    assert rig.image_shape == (INFOMCV_SIZE[1], INFOMCV_SIZE[0])
-    # a size stored in the file is used too
-    text = config.read_text().replace("</opencv_storage>", "<image_width>320</image_width><image_height>240</image_height></opencv_storage>")
-    config.write_text(text)
-    assert cam.load_opencv_camera(config).width == 320
-
-
-def test_xml_malformed_numbers_and_camera_behind(silhouettes_dir, tmp_path):
-    config = _copy_without(silhouettes_dir / INFOMCV / "cam3" / "config.xml", tmp_path / "c" / "config.xml")
-    text = config.read_text()
-    config.write_text(text.replace("<rows>3</rows>\n  <cols>1</cols>", "<rows>2</rows>\n  <cols>1</cols>", 1))
-    with pytest.raises(ParseError, match="Rotation.*2x1") as info:
-        cam.load_opencv_camera(config, image_size=INFOMCV_SIZE)
-    assert info.value.line is not None
-    config.write_text(text)
-    center = cam.load_opencv_rig(tmp_path, image_size=INFOMCV_SIZE).centers[0]
-    with pytest.raises(InputError, match="'c'"):
-        # twice the camera's position is behind a camera that looks at the origin
-        cam.load_opencv_rig(tmp_path, image_size=INFOMCV_SIZE, capture_center=2 * center)
-    config.write_text("<opencv_storage><CameraMatrix>")
-    with pytest.raises(ParseError, match="invalid XML"):
-        cam.load_opencv_camera(config, image_size=INFOMCV_SIZE)
-
-
 def test_undistort_the_real_lenses(silhouettes_dir):
     """The INFOMCV lenses are strongly barrel-distorted: every pixel but the far corners (beyond the
     fold of the lens model) has a ray, and each ray reprojects onto its pixel."""
-    rig = cam.load_opencv_rig(silhouettes_dir / INFOMCV)
+    rig = calib.load_opencv_rig(silhouettes_dir / INFOMCV)
     for c in rig.cameras:
         grid = cam.normalised_pixel_grid(c)
         ok = np.isfinite(grid[..., 0])

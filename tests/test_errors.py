@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxskel import camera, config, estimate_cli, grid, mocap
+from jaxskel import calib, camera, config, estimate_cli, grid, mocap
 from jaxskel.errors import ConfigError, InputError, JaxskelError, ParseError
 
 INFOMCV = "infomcv_voxel_4cam"
@@ -157,13 +157,13 @@ def _copy_calibrations(silhouettes_dir, target: Path) -> Path:
 
 def test_opencv_rig_with_a_camera_behind_the_capture_area(silhouettes_dir, tmp_path):
     folder = _copy_calibrations(silhouettes_dir, tmp_path / "rig")
-    rig = camera.load_opencv_rig(folder, image_size=INFOMCV_SIZE)
+    rig = calib.load_opencv_rig(folder, image_size=INFOMCV_SIZE)
     # A capture centre beyond camera 2 (seen from the rig's middle) is behind camera 2.
     beyond = rig.centers[1] + 2.0 * (rig.centers[1] - rig.centers.mean(axis=0))
     behind = [c.name for c in rig.cameras if (c.R @ beyond + c.t)[2] <= 0]
     assert "cam2" in behind
     with raises(InputError, "'cam2' (depth -", "in front of the camera, got it behind", f"{folder}/<camera>/config.xml") as info:
-        camera.load_opencv_rig(folder, image_size=INFOMCV_SIZE, capture_center=beyond)
+        calib.load_opencv_rig(folder, image_size=INFOMCV_SIZE, capture_center=beyond)
     assert all((f"'{name}' (depth" in str(info.value)) == (name in behind) for name in rig.names), str(info.value)
 
 
@@ -174,13 +174,13 @@ def test_rig_with_mixed_image_sizes_names_the_cameras(tmp_path):
     with raises(InputError, "Rig.cameras: expected one image size", "640x480 for 'a', 'c'", "800x600 for 'b'"):
         camera.Rig((a, b, c))
     # the same rig in a file: the error names the line of the odd camera's width
-    path = camera.save_rig(camera.Rig((a, c)), tmp_path / "rig.yaml")
+    path = calib.save_rig(camera.Rig((a, c)), tmp_path / "rig.yaml")
     text = path.read_text()
     second = line_of(text, "name: c")
     path.write_text("\n".join(line.replace("width: 640", "width: 800") if n > second else line
                               for n, line in enumerate(text.splitlines(), 1)) + "\n")
     with raises(ParseError, f"{path}:{line_of(text, 'width', after=second)}:", "expected one image size", "800x480 for 'c'"):
-        camera.load_rig(path)
+        calib.load_rig(path)
 
 
 def test_rig_needs_cameras(unchecked):
@@ -192,7 +192,7 @@ def test_rig_needs_cameras(unchecked):
 
 def _rig_file(tmp_path) -> tuple[Path, str]:
     rig = camera.Rig((camera.look_at_camera((3, 0, 1), (0, 0, 1), name="a"), camera.look_at_camera((-3, 0, 1), (0, 0, 1), name="b")))
-    path = camera.save_rig(rig, tmp_path / "rig.yaml")
+    path = calib.save_rig(rig, tmp_path / "rig.yaml")
     return path, path.read_text()
 
 
@@ -221,7 +221,7 @@ def test_rig_yaml_values_name_file_line_and_key(tmp_path, old, new, fragments):
         line = line_of(text, "K:", after=line_of(text, "name: b"))
     path.write_text(broken)
     with raises(ParseError, f"{path}:{line}: ", *fragments):
-        camera.load_rig(path)
+        calib.load_rig(path)
 
 
 def test_rig_yaml_non_rotation(tmp_path):
@@ -232,28 +232,28 @@ def test_rig_yaml_non_rotation(tmp_path):
     lines[R_line] = lines[R_line].replace("0.0, -1.0, 0.0", "0.0, -2.0, 0.0")  # first row of R, doubled
     path.write_text("\n".join(lines) + "\n")
     with raises(ParseError, f"{path}:{R_line}: ", "Camera 'b'.R: expected a rotation matrix"):
-        camera.load_rig(path)
+        calib.load_rig(path)
 
 
 def test_rig_yaml_structure(tmp_path):
     path = tmp_path / "rig.yaml"
     path.write_text("format: jaxskel-rig\nversion: 1\ncameras:\n  - name: a\n    width: 10\n")
     with raises(ParseError, f"{path}:4: cameras[0]: missing key(s) ['height', 'K', 'R', 't']"):
-        camera.load_rig(path)
+        calib.load_rig(path)
     path.write_text("format: jaxskel-rig\nversion: 2\ncameras: []\n")
     with raises(ParseError, f"{path}:2: expected version 1, got 2"):
-        camera.load_rig(path)
+        calib.load_rig(path)
     path.write_text("format: something-else\n")
     with raises(ParseError, f"{path}:1: expected a mapping with format: jaxskel-rig", "'something-else'"):
-        camera.load_rig(path)
+        calib.load_rig(path)
     path.write_text("format: jaxskel-rig\nversion: 1\ncameras: [\n")
     with raises(ParseError, f"{path}:4: invalid YAML"):
-        camera.load_rig(path)
+        calib.load_rig(path)
     path.write_bytes(b"format: jaxskel-rig\nversion: 1\ncameras: \xff\n")
     with raises(ParseError, f"{path}:3: expected UTF-8 text, got the byte 0xff"):
-        camera.load_rig(path)
+        calib.load_rig(path)
     with raises(ParseError, f"{tmp_path / 'nowhere.yaml'}: cannot read the rig file"):
-        camera.load_rig(tmp_path / "nowhere.yaml")
+        calib.load_rig(tmp_path / "nowhere.yaml")
 
 
 def _calibration(silhouettes_dir, tmp_path) -> tuple[Path, str]:
@@ -267,13 +267,13 @@ def test_opencv_xml_singular_matrix_and_non_rotation_name_the_node(silhouettes_d
     path, text = _calibration(silhouettes_dir, tmp_path)
     path.write_text(text.replace("4.90756439e+02 0. 3.34690674e+02", "0. 0. 3.34690674e+02"))
     with raises(ParseError, f"{path}:{line_of(text, '<CameraMatrix')}: ", "Camera 'camX'.K: expected an invertible camera matrix"):
-        camera.load_opencv_camera(path, image_size=INFOMCV_SIZE)
+        calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
     rotation = re.search(r"<Rotation.*?</Rotation>", text, re.S).group(0)
     matrix = ("<Rotation type_id=\"opencv-matrix\">\n  <rows>3</rows>\n  <cols>3</cols>\n  <dt>d</dt>\n"
               "  <data>1. 0. 0. 0. 1. 0. 0. 0. -1.</data></Rotation>")  # a reflection
     path.write_text(text.replace(rotation, matrix))
     with raises(ParseError, f"{path}:{line_of(text, '<Rotation')}: ", "Camera 'camX'.R: expected a rotation matrix"):
-        camera.load_opencv_camera(path, image_size=INFOMCV_SIZE)
+        calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
 
 
 @pytest.mark.parametrize("old, new, node, fragments", [
@@ -293,17 +293,17 @@ def test_opencv_xml_bad_nodes_name_file_and_line(silhouettes_dir, tmp_path, old,
     broken = text.replace(old, new, 1)
     path.write_text(broken)
     with raises(ParseError, f"{path}:{line_of(broken, node)}: ", *fragments):
-        camera.load_opencv_camera(path, image_size=None if "image_width" in new else INFOMCV_SIZE)
+        calib.load_opencv_camera(path, image_size=None if "image_width" in new else INFOMCV_SIZE)
 
 
 def test_opencv_xml_not_utf8_or_not_xml(silhouettes_dir, tmp_path):
     path, text = _calibration(silhouettes_dir, tmp_path)
     path.write_bytes(text.encode().replace(b"<dt>d</dt>", b"<dt>\xe9</dt>", 1))
     with raises(ParseError, f"{path}:{line_of(text, '<dt>d</dt>')}: expected UTF-8 text, got the byte 0xe9"):
-        camera.load_opencv_camera(path, image_size=INFOMCV_SIZE)
+        calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
     path.write_text(text[: len(text) // 2])
     with raises(ParseError, f"{path}:", "invalid XML"):
-        camera.load_opencv_camera(path, image_size=INFOMCV_SIZE)
+        calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -636,7 +636,7 @@ def mask_setup(tmp_path):
     """A 2-camera rig YAML (8 x 6 images) and a folder of one all-foreground mask per camera."""
     rig = camera.Rig(tuple(camera.look_at_camera(c, (0, 0, 1), width=8, height=6, name=n)
                            for n, c in (("a", (3, 0, 1)), ("b", (-3, 0, 1)))))
-    rig_path = camera.save_rig(rig, tmp_path / "rig.yaml")
+    rig_path = calib.save_rig(rig, tmp_path / "rig.yaml")
     folder = tmp_path / "masks"
     for name in rig.names:
         (folder / name).mkdir(parents=True)

@@ -15,7 +15,7 @@ import pytest
 from jaxtyping import TypeCheckError
 
 from jaxskel import fit, skeleton
-from jaxskel.camera import rodrigues
+from jaxskel.calib import rodrigues
 from jaxskel.errors import InputError
 from jaxskel.graph import PaddedGraph, SkeletalGraph
 from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, symmetric_template

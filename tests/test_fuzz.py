@@ -5,7 +5,7 @@ never in another exception (IndexError, OverflowError, UnicodeDecodeError, numpy
 
 Sources: the CMU skeleton 02.asf, the first frames of the CMU trial 02_05.amc, a BVH written by
 ``mocap.write_bvh(asf_to_bvh(...))`` from them, an OpenCV calibration of the real 4-camera data, a
-rig YAML written by ``camera.save_rig`` and a PNG mask. Hypothesis draws the edits with a fixed
+rig YAML written by ``calib.save_rig`` and a PNG mask. Hypothesis draws the edits with a fixed
 seed (``derandomize=True``) and a bounded number of examples, so every run tests the same cases.
 
 Each reader runs twice: with the test session's runtime annotation checks (an annotation that does
@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from jaxskel import camera, estimate_cli, mocap
+from jaxskel import calib, camera, estimate_cli, mocap
 from jaxskel.errors import ParseError
 
 INFOMCV = "infomcv_voxel_4cam"
@@ -147,12 +147,12 @@ def check_bvh(path: Path, _):
 
 
 def check_xml(path: Path, _):
-    c = camera.load_opencv_camera(path, image_size=INFOMCV_SIZE)
+    c = calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
     assert np.all(np.isfinite(c.K)) and c.width > 0
 
 
 def check_rig(path: Path, _):
-    rig = camera.load_rig(path)
+    rig = calib.load_rig(path)
     assert len(rig) >= 1 and all(np.all(np.isfinite(c.R)) for c in rig.cameras)
 
 
@@ -218,7 +218,7 @@ def rig_source(tmp_path_factory):
     path = tmp_path_factory.mktemp("rig") / "rig.yaml"
     rig = camera.ring_rig(n_cameras=2)
     distorted = camera.look_at_camera((0, 4, 2), (0, 0, 1), name="d", dist=(-0.2, 0.05, 1e-3, -1e-3, 0.01))
-    camera.save_rig(camera.Rig(rig.cameras + (distorted,)), path)
+    calib.save_rig(camera.Rig(rig.cameras + (distorted,)), path)
     return path.read_bytes()
 
 

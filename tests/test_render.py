@@ -6,7 +6,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 from test_body import tpose  # the hand-written T-pose in the contract's point format
 
-from jaxskel import body, render
+from jaxskel import body, calib, render
 from jaxskel import camera as cam
 from jaxskel.errors import InputError
 
@@ -173,7 +173,7 @@ def test_sphere_silhouette_is_the_analytic_ellipse():
 
 
 def test_sphere_silhouette_with_distortion(silhouettes_dir):
-    camera = cam.load_opencv_rig(silhouettes_dir / "infomcv_voxel_4cam").cameras[0]
+    camera = calib.load_opencv_rig(silhouettes_dir / "infomcv_voxel_4cam").cameras[0]
     xy = cam.normalised_pixel_grid(camera)
     # a sphere towards the image corner, where the distortion is strongest
     origin, direction = cam.pixel_rays(camera, np.array([540.0, 400.0]))
@@ -181,7 +181,7 @@ def test_sphere_silhouette_with_distortion(silhouettes_dir):
 
 
 def test_distorted_body_matches_ray_casting(silhouettes_dir):
-    rig = cam.load_opencv_rig(silhouettes_dir / "infomcv_voxel_4cam")
+    rig = calib.load_opencv_rig(silhouettes_dir / "infomcv_voxel_4cam")
     positions, names = tpose(offset=(0.5, 0.4, 0.0))
     silhouettes = render.render_silhouettes(rig, positions, names)
     check_against_ray_casting(rig, body.body_mesh(positions, names), silhouettes, np.random.default_rng(1), distorted_ray_directions)
