@@ -11,7 +11,7 @@ from jaxskel import calib
 from jaxskel import camera as cam
 from jaxskel.errors import InputError
 
-# Agreement of two float64 projections of the same point: the issue asks for 1e-6 px.
+# Agreement of two float64 projections of the same point, in pixels.
 PROJECTION_TOL_PX = 1e-6
 # Undistorted pixels must reproject onto themselves this closely (Newton-polished, ~1e-9 px).
 REPROJECTION_TOL_PX = 1e-6

@@ -14,7 +14,7 @@ from jaxskel import builtin, mocap
 from jaxskel.errors import InputError, ParseError
 
 # Bone lengths are recomputed from float64 rotations: anything beyond 1e-6 m is a bug, not rounding.
-BONE_LENGTH_TOL = 1e-6  # m (the requirement)
+BONE_LENGTH_TOL = 1e-6  # m
 # Two float64 implementations of the same chain of ~10 rotations agree to ~1e-15 m; 1e-9 leaves room.
 SAME_MATH_TOL = 1e-9  # m
 FOOT_POINTS = ("lfoot", "rfoot", "ltoes", "rtoes")
