@@ -172,7 +172,7 @@ def test_synthetic_body_gives_five_end_nodes_at_head_hands_feet(pose, yaw):
 def test_graph_does_not_depend_on_where_the_grid_sits(block, shift):
     """The same voxels (in world space) on a grid placed ``shift`` voxels lower give the same
     graph: the carve places the grid on each frame's person, and that placement must not change
-    the skeleton. With blocks aligned to the grid's corner an odd shift used to give another graph."""
+    the skeleton (blocks aligned to the grid's corner would give another graph for an odd shift)."""
     occ, _ = bench.synthetic_body("walk", GRID, np.deg2rad(60.0))
     shift = np.array(shift)
     moved_grid = GRID.with_origin(np.asarray(GRID.origin) - shift * VOX)
