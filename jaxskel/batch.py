@@ -1,13 +1,18 @@
 """Batch evaluation of CMU (or built-in) sequences: chunks of frames run anywhere, results kept on disk.
 
-A run is split into chunks of consecutive evaluated frames. Each chunk renders its frames from the
-sequence's rig, runs the estimator and scores it against the mocap joints; its results are written
-atomically to ``<out>/chunks/<sequence>/<first frame>.npz`` as soon as it finishes. When every chunk
-of a sequence is there, the sequence's per-frame table ``<out>/frames/<sequence>.csv`` is written
-(atomically too). A run that is interrupted and started again skips every chunk already on disk, so
-it loses nothing and redoes nothing; its final metrics equal an uninterrupted run's.
+A run is split into chunks of consecutive evaluated frames (:data:`DEFAULT_CHUNK_FRAMES`, 16).
+Each chunk renders its frames from the sequence's rig, runs the estimator and scores it against the
+mocap joints; its results are written atomically to ``<out>/chunks/<sequence>/<first frame>.npz``
+as soon as it finishes. When every evaluated frame of a sequence is on disk, the sequence's
+per-frame table ``<out>/frames/<sequence>.csv`` is written (atomically too).
 
-Chunks run in local worker processes (the default), or on a Dask cluster.
+A run that is interrupted and started again reuses every frame already on disk (whatever chunks
+held them) and evaluates only the rest, so a kill loses at most one chunk per worker; it says how
+many frames it reused, and its final metrics equal an uninterrupted run's (each frame's estimate
+depends on that frame alone).
+
+Chunks run in local worker processes (the default), or on a Dask cluster. The progress bar counts
+frames as workers finish them (on Dask, as chunks finish) and shows tqdm's rate and ETA.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import functools
 import io
 import math
 import os
+import queue
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -30,8 +36,8 @@ from jaxskel.errors import ConfigError, InputError
 from jaxskel.skeleton import JOINTS
 
 STAGES = ("carve", "scoop", "match", "fit", "total")
-# Frames per chunk: the unit of work and of resumption. JAXSKEL_CHUNK_FRAMES overrides it (tests).
-DEFAULT_CHUNK_FRAMES = int(os.environ.get("JAXSKEL_CHUNK_FRAMES", "64"))
+# Frames per chunk: the unit of work and of what a kill can lose. JAXSKEL_CHUNK_FRAMES overrides it (tests).
+DEFAULT_CHUNK_FRAMES = int(os.environ.get("JAXSKEL_CHUNK_FRAMES", "16"))
 # The ring rig of camera.ring_rig sees a person anywhere within about this distance (m) of its
 # centre; sequences that wander farther get a proportionally wider ring.
 RING_REACH = 1.5
@@ -126,31 +132,45 @@ def pipeline_options(config: ExperimentConfig):
     )
 
 
-_ESTIMATORS: dict = {}
-
-
 def _estimator(config: ExperimentConfig, sequence: str):
-    """One compiled estimator per (config, sequence) in each process: a sequence compiles once."""
-    # What the estimator is built from: the motion, the rig and the pipeline's options (all hashable).
+    """(estimator, rig, positions, names) of a sequence under ``config``: one compiled estimator per
+    process for the sequence it is working on (a sequence compiles once)."""
     data = config.data
-    key = (data.source, data.cmu_dir, data.builtin_seconds, sequence, config.rig, pipeline_options(config))
-    if key not in _ESTIMATORS:
-        from jaxskel import pipeline, skeleton
+    return _sequence_estimator(data.source, data.cmu_dir, data.builtin_seconds, sequence, config.rig,
+                               pipeline_options(config))
 
-        skel, positions, names = load_sequence(config.data.source, sequence, config.data.cmu_dir, config.data.builtin_seconds)
-        rig = sequence_rig(config, positions)
-        template = skeleton.template_from_asf(skel)
-        _ESTIMATORS.clear()  # one sequence at a time per worker keeps memory flat
-        _ESTIMATORS[key] = (pipeline.PoseEstimator(rig, template, pipeline_options(config)), rig, positions, names)
-    return _ESTIMATORS[key]
+
+@functools.lru_cache(maxsize=1)  # one sequence at a time per worker keeps memory flat
+def _sequence_estimator(source, cmu_dir, builtin_seconds, sequence, rig_config, options):
+    from jaxskel import pipeline, skeleton
+
+    skel, positions, names = load_sequence(source, sequence, cmu_dir, builtin_seconds)
+    rig = sequence_rig(ExperimentConfig(rig=rig_config), positions)
+    return pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel), options), rig, positions, names
 
 
 # ------------------------------------------------------------------------------------------------
 # One chunk
 
 
+# Where process_chunk reports each finished frame as (sequence, frame): a callable in the process
+# that runs the batch, a queue in a worker process (set by _worker_init), or None.
+_FRAME_SINK = None
+
+
+def _frame_done(sequence: str, frame: int) -> None:
+    sink = _FRAME_SINK
+    if sink is None:
+        return
+    if callable(sink):
+        sink((sequence, frame))
+    else:
+        sink.put((sequence, frame))
+
+
 def process_chunk(chunk: Chunk) -> dict:
-    """Render, estimate and score the frames of one chunk. A failing frame is recorded, never raised."""
+    """Render, estimate and score the frames of one chunk, reporting each finished frame
+    (:func:`_frame_done`). A failing frame is recorded, never raised."""
     from jaxskel import noise, render, skeleton
 
     estimator, rig, positions, names = _estimator(chunk.config, chunk.sequence)
@@ -176,6 +196,7 @@ def process_chunk(chunk: Chunk) -> dict:
         except Exception as err:  # noqa: BLE001 - a batch records the failed frame and goes on
             status.append(f"error:{type(err).__name__}")
             messages[-1] = f"{type(err).__name__}: {err}"
+        _frame_done(chunk.sequence, frame)
     return {
         "sequence": chunk.sequence,
         "frames": np.asarray(chunk.frames, dtype=np.int64),
@@ -218,6 +239,15 @@ def load_chunk(path: Path) -> dict:
         return {k: data[k] for k in data.files}
 
 
+def _saved_frames(path: Path) -> tuple[int, ...]:
+    """The frames a chunk file holds; none when it cannot be read (then they are evaluated again)."""
+    try:
+        with np.load(path) as data:
+            return tuple(int(f) for f in data["frames"])
+    except (OSError, ValueError, KeyError, EOFError):
+        return ()
+
+
 FRAME_COLUMNS = (
     ["sequence", "frame", "status", "ok", "grid"]
     + [f"err_{j}" for j in JOINTS]
@@ -227,12 +257,16 @@ FRAME_COLUMNS = (
 )
 
 
-def frames_table(sequence: str, parts: list[dict]) -> list[dict]:
-    """Per-frame rows (sorted by frame) from chunk results."""
-    rows = []
-    for part in sorted(parts, key=lambda p: int(p["frames"][0])):
+def frames_table(sequence: str, parts: list[dict], frames: Iterable[int] | None = None) -> list[dict]:
+    """Per-frame rows, sorted by frame, from chunk results: of ``frames`` (default: every frame of
+    the parts), each taken once."""
+    wanted = None if frames is None else set(int(f) for f in frames)
+    rows = {}
+    for part in parts:
         errors = 1000.0 * np.linalg.norm(part["estimate"] - part["truth"], axis=-1)
         for k, frame in enumerate(part["frames"]):
+            if int(frame) in rows or (wanted is not None and int(frame) not in wanted):
+                continue
             ok = bool(np.all(np.isfinite(part["estimate"][k])))
             row = {"sequence": sequence, "frame": int(frame), "status": str(part["status"][k]), "ok": int(ok),
                    "grid": str(part["grid"][k]) if "grid" in part else ""}
@@ -244,8 +278,8 @@ def frames_table(sequence: str, parts: list[dict]) -> list[dict]:
             for s, stage in enumerate(STAGES):
                 row[f"ms_{stage}"] = float(part["times_ms"][k, s])
             row["message"] = str(part["messages"][k]) if "messages" in part else ""
-            rows.append(row)
-    return rows
+            rows[int(frame)] = row
+    return [rows[f] for f in sorted(rows)]
 
 
 def write_frames_csv(path: Path, rows: list[dict]) -> None:
@@ -276,63 +310,114 @@ def read_frames_csv(path: Path) -> dict:
 # Running
 
 
-def plan(config: ExperimentConfig, chunk_frames: int = DEFAULT_CHUNK_FRAMES) -> dict[str, list[Chunk]]:
-    """Chunks of every sequence of the run."""
+def plan(config: ExperimentConfig, chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+         done: dict[str, set[int]] | None = None) -> dict[str, list[Chunk]]:
+    """Chunks of every sequence of the run, of the evaluated frames not in ``done[sequence]``."""
     chunks = {}
-    for sequence in sequence_names(config):
-        _, positions, _ = load_sequence(config.data.source, sequence, config.data.cmu_dir, config.data.builtin_seconds)
-        frames = evaluated_frames(config, positions.shape[0])
-        chunks[sequence] = [Chunk(config, sequence, frames[i:i + chunk_frames]) for i in range(0, len(frames), chunk_frames)]
+    for sequence, frames in evaluated_by_sequence(config).items():
+        left = [f for f in frames if f not in (done or {}).get(sequence, ())]
+        chunks[sequence] = [Chunk(config, sequence, tuple(left[i:i + chunk_frames])) for i in range(0, len(left), chunk_frames)]
     return chunks
 
 
+def evaluated_by_sequence(config: ExperimentConfig) -> dict[str, tuple[int, ...]]:
+    """The evaluated frames of every sequence of the run."""
+    out = {}
+    for sequence in sequence_names(config):
+        _, positions, _ = load_sequence(config.data.source, sequence, config.data.cmu_dir, config.data.builtin_seconds)
+        out[sequence] = evaluated_frames(config, positions.shape[0])
+    return out
+
+
 def _executor(workers: int | None, scheduler: str | None):
-    """(submit-many function, close function) for local processes or a Dask cluster."""
+    """(run-many function, close function) for local processes or a Dask cluster.
+
+    ``run_many(fn, items, on_frame=None)`` yields each item's result as it finishes; ``on_frame``
+    receives each frame that :func:`process_chunk` reports finished, as soon as a worker reports it
+    (on Dask frames are not reported one by one: the caller counts a chunk's frames with its result).
+    """
     if scheduler:
-        from distributed import Client, LocalCluster, as_completed
-
-        if scheduler == "local":
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
-            client = Client(cluster)
-        else:
-            cluster, client = None, Client(scheduler)
-
-        def run_many(fn, items):
-            futures = client.map(fn, items, pure=False)
-            for future in as_completed(futures):
-                yield future.result()
-
-        def close():
-            client.close()
-            if cluster is not None:
-                cluster.close()
-
-        return run_many, close
+        return _dask_executor(workers, scheduler)
     workers = workers or os.cpu_count() or 1
     if workers == 1:
-        return (lambda fn, items: (fn(item) for item in items)), (lambda: None)
+        return _in_process, (lambda: None)
     import concurrent.futures
     import multiprocessing
 
     # spawn, not fork: JAX's runtime is multithreaded and does not survive a fork.
     context = multiprocessing.get_context("spawn")
+    frames = context.Queue()
     pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
-                                                  initargs=(context.Value("i", 0),))
+                                                  initargs=(context.Value("i", 0), frames))
 
-    def run_many(fn, items):
-        futures = [pool.submit(fn, item) for item in items]
-        for future in concurrent.futures.as_completed(futures):
+    def run_many(fn, items, on_frame=None):
+        pending = {pool.submit(fn, item) for item in items}
+        while pending:
+            finished, pending = concurrent.futures.wait(pending, timeout=0.25,
+                                                        return_when=concurrent.futures.FIRST_COMPLETED)
+            _drain(frames, on_frame)
+            for future in finished:
+                yield future.result()
+
+    def close():
+        pool.shutdown(cancel_futures=True)
+        frames.close()
+
+    return run_many, close
+
+
+def _in_process(fn, items, on_frame=None):
+    global _FRAME_SINK
+    for item in items:
+        _FRAME_SINK = on_frame
+        try:
+            result = fn(item)
+        finally:
+            _FRAME_SINK = None
+        yield result
+
+
+def _drain(frames, on_frame) -> None:
+    while True:
+        try:
+            item = frames.get_nowait()
+        except queue.Empty:
+            return
+        if on_frame is not None:
+            on_frame(item)
+
+
+def _dask_executor(workers: int | None, scheduler: str):
+    from distributed import Client, LocalCluster, as_completed
+
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        cluster, client = None, Client(scheduler)
+
+    def run_many(fn, items, on_frame=None):
+        futures = client.map(fn, items, pure=False)
+        for future in as_completed(futures):
             yield future.result()
 
-    return run_many, (lambda: pool.shutdown(cancel_futures=True))
+    def close():
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+    return run_many, close
 
 
-def _worker_init(counter):
+def _worker_init(counter, frames=None):
     """Each worker on a CPU of its own, taken in turn: JAX then computes with one thread per
-    worker, and the workers do not contend for the cores (:mod:`jaxskel.threads`)."""
+    worker, and the workers do not contend for the cores (:mod:`jaxskel.threads`). ``frames``: the
+    queue its finished frames are reported to."""
+    global _FRAME_SINK
     from jaxskel import threads
 
+    _FRAME_SINK = frames
     with counter.get_lock():
         index = counter.value
         counter.value += 1
@@ -348,48 +433,81 @@ def _save_result(out: Path, result: dict) -> str:
 def run_batch(config: ExperimentConfig, out: Path, workers: int | None = None, scheduler: str | None = None,
               progress: bool = True, chunk_frames: int = DEFAULT_CHUNK_FRAMES,
               on_chunk: Callable[[str], None] | None = None) -> dict[str, dict]:
-    """Evaluate every sequence of ``config`` into ``out``, resuming; returns each sequence's frame arrays."""
-    out = Path(out)
-    chunks = plan(config, chunk_frames)
-    todo = []
-    for sequence, items in chunks.items():
-        if (out / "frames" / f"{sequence}.csv").is_file():
-            continue
-        todo += [c for c in items if not (out / "chunks" / sequence / f"{c.key}.npz").is_file()]
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
+    """Evaluate every sequence of ``config`` into ``out``, resuming; returns each sequence's frame arrays.
 
-        bar = tqdm(total=sum(len(c.frames) for c in todo), unit="frame", desc=config.name)
+    With ``progress``: a line saying how many frames an earlier run left on disk (when it left
+    any), then a bar counting frames as they finish. ``on_chunk(sequence)`` after each saved chunk.
+    """
+    out = Path(out)
+    evaluated = evaluated_by_sequence(config)
+    done = {s: _frames_on_disk(out, s, frames) for s, frames in evaluated.items()}
+    chunks = plan(config, chunk_frames, done)
+    todo = [c for items in chunks.values() for c in items]
+    total, reused = sum(map(len, evaluated.values())), sum(map(len, done.values()))
+    if progress and reused:
+        print(f"resuming: {reused} of {total} frames already done in {out}", flush=True)
     if todo:
-        run_many, close = _executor(workers, scheduler)
-        try:
-            for result in run_many(process_chunk, todo):
-                seq = _save_result(out, result)
-                if bar is not None:
-                    bar.update(len(result["frames"]))
-                if on_chunk is not None:
-                    on_chunk(seq)
-                _finish_sequence_if_complete(out, seq, chunks[seq])
-        finally:
-            close()
-            if bar is not None:
-                bar.close()
-    for sequence, items in chunks.items():
-        _finish_sequence_if_complete(out, sequence, items)
-    missing = [s for s in chunks if not (out / "frames" / f"{s}.csv").is_file()]
+        _run_chunks(config, out, todo, evaluated, done, workers, scheduler, on_chunk,
+                    bar=_progress_bar(config, total, reused) if progress else None)
+    for sequence, frames in evaluated.items():
+        _finish_sequence(out, sequence, frames, done[sequence])
+    missing = [s for s in evaluated if not (out / "frames" / f"{s}.csv").is_file()]
     if missing:
         raise InputError(f"run {out}: sequences {missing} did not finish")
-    return {s: read_frames_csv(out / "frames" / f"{s}.csv") for s in chunks}
+    return {s: read_frames_csv(out / "frames" / f"{s}.csv") for s in evaluated}
 
 
-def _finish_sequence_if_complete(out: Path, sequence: str, items: Iterable[Chunk]) -> None:
+def _progress_bar(config: ExperimentConfig, total: int, reused: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=reused, unit="frame", desc=config.name, smoothing=0.05)
+
+
+def _run_chunks(config, out: Path, todo: list[Chunk], evaluated, done, workers, scheduler, on_chunk, bar) -> None:
+    """Run ``todo`` and save each chunk as it finishes; the bar counts each frame once, when a worker
+    reports it or else with its chunk."""
+    counted = set()
+
+    def count(item) -> None:
+        if item not in counted:
+            counted.add(item)
+            if bar is not None:
+                bar.update(1)
+
+    run_many, close = _executor(workers, scheduler)
+    try:
+        for result in run_many(process_chunk, todo, on_frame=count):
+            seq = _save_result(out, result)
+            for frame in result["frames"]:
+                count((seq, int(frame)))
+            done[seq].update(int(f) for f in result["frames"])
+            if on_chunk is not None:
+                on_chunk(seq)
+            _finish_sequence(out, seq, evaluated[seq], done[seq])
+    finally:
+        close()
+        if bar is not None:
+            bar.close()
+
+
+def _frames_on_disk(out: Path, sequence: str, frames: tuple[int, ...]) -> set[int]:
+    """The evaluated frames of ``sequence`` an earlier run left in ``out``: all of them when its
+    table is written, else those of its chunk files."""
+    if (out / "frames" / f"{sequence}.csv").is_file():
+        return set(frames)
+    saved = set()
+    for path in sorted((out / "chunks" / sequence).glob("*.npz")):
+        saved.update(_saved_frames(path))
+    return saved & set(frames)
+
+
+def _finish_sequence(out: Path, sequence: str, frames: tuple[int, ...], done: set[int]) -> None:
+    """Write the sequence's per-frame table once every evaluated frame is on disk."""
     target = out / "frames" / f"{sequence}.csv"
-    if target.is_file():
+    if target.is_file() or not done.issuperset(frames):
         return
-    paths = [out / "chunks" / sequence / f"{c.key}.npz" for c in items]
-    if all(p.is_file() for p in paths):
-        write_frames_csv(target, frames_table(sequence, [load_chunk(p) for p in paths]))
+    parts = [load_chunk(p) for p in sorted((out / "chunks" / sequence).glob("*.npz")) if _saved_frames(p)]
+    write_frames_csv(target, frames_table(sequence, parts, frames))
 
 
 def median_timing(per_sequence: dict[str, dict]) -> dict[str, float]:

@@ -72,7 +72,7 @@ def test_small_run_metrics_match_frames(cmu_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_interrupted_run_resumes_without_redoing(cmu_dir, tmp_path):
+def test_interrupted_run_resumes_without_redoing(cmu_dir, tmp_path, capsys):
     config = _runner().resolve(load_config(TABLE1, SMALL + [f"data.cmu_dir={cmu_dir}", "data.max_frames=2"]))
 
     class Stop(Exception):
@@ -87,10 +87,47 @@ def test_interrupted_run_resumes_without_redoing(cmu_dir, tmp_path):
     assert len(done) == 1
     stamp = done[0].stat().st_mtime_ns
     seen = []
-    result = batch.run_batch(config, tmp_path, workers=1, progress=False, chunk_frames=1, on_chunk=seen.append)
+    capsys.readouterr()
+    result = batch.run_batch(config, tmp_path, workers=1, progress=True, chunk_frames=1, on_chunk=seen.append)
+    out, err = capsys.readouterr()
+    assert f"resuming: 1 of 4 frames already done in {tmp_path}" in out
+    assert "4/4" in err  # the bar counts the reused frame and the three evaluated now
     assert len(seen) == 3  # 2 sequences x 2 frames, one was already done
     assert done[0].stat().st_mtime_ns == stamp
     assert {s: len(r["frames"]) for s, r in result.items()} == {"02_01": 2, "16_11": 2}
+    # A finished run resumed again evaluates nothing and says so.
+    again = batch.run_batch(config, tmp_path, workers=1, progress=True, chunk_frames=1, on_chunk=seen.append)
+    assert f"resuming: 4 of 4 frames already done in {tmp_path}" in capsys.readouterr().out
+    assert len(seen) == 3
+    for name in result:
+        np.testing.assert_array_equal(again[name]["errors_mm"], result[name]["errors_mm"])
+
+
+def test_resume_reuses_frames_saved_in_other_chunks(tmp_path, monkeypatch):
+    """Frames on disk count whatever chunks held them (an earlier run with another chunk size): the
+    run evaluates only the others, and the table has every evaluated frame once, in order."""
+    config = load_config(REPO / "configs" / "demo.yaml", ["data.builtin_seconds=1.0", "data.frame_step=10"])
+    frames = batch.evaluated_frames(config, batch.load_sequence("builtin", "builtin", None, 1.0)[1].shape[0])
+    assert len(frames) >= 6
+    evaluated = []
+
+    def fake_chunk(chunk):
+        evaluated.extend(chunk.frames)
+        n = len(chunk.frames)
+        return {"sequence": chunk.sequence, "frames": np.asarray(chunk.frames, np.int64), "status": np.full(n, "ok"),
+                "estimate": np.zeros((n, 15, 3)) + np.asarray(chunk.frames)[:, None, None], "truth": np.zeros((n, 15, 3)),
+                "times_ms": np.zeros((n, len(batch.STAGES))), "messages": np.full(n, ""), "grid": np.full(n, "")}
+
+    monkeypatch.setattr(batch, "process_chunk", fake_chunk)
+    # An earlier run saved frames[0:3] in one chunk and frames[4] in another.
+    batch.save_chunk(tmp_path / "chunks" / "builtin" / f"{frames[0]:06d}.npz", fake_chunk(batch.Chunk(config, "builtin", frames[:3])))
+    batch.save_chunk(tmp_path / "chunks" / "builtin" / f"{frames[4]:06d}.npz", fake_chunk(batch.Chunk(config, "builtin", frames[4:5])))
+    evaluated.clear()
+    result = batch.run_batch(config, tmp_path, workers=1, progress=False, chunk_frames=2)
+    assert evaluated == [frames[3]] + list(frames[5:])
+    assert result["builtin"]["frames"].tolist() == list(frames)
+    # The estimate of frame f sits f metres from the origin: each row holds its own frame's result.
+    np.testing.assert_allclose(result["builtin"]["errors_mm"][:, 0], 1000 * np.sqrt(3) * np.asarray(frames))
 
 
 @pytest.mark.slow
