@@ -30,7 +30,8 @@ WITHIN_THRESHOLDS_MM = (50, 100)
 # The x axis of Fig. 3b.
 CURVE_THRESHOLDS_MM = np.arange(0, 201, 5)
 
-# The paper's Table 1: frames and limb errors per sequence (FootR, FootL, HandR, HandL).
+# The paper's Table 1: frames and limb errors per sequence (FootR, FootL, HandR, HandL). "Average"
+# is its last row, the sums over all ten sequences (its percentages are of the 19,856 frames).
 PAPER_TABLE1 = {
     "01_01": (2750, 0, 0, 51, 36),
     "02_01": (342, 0, 0, 10, 47),
@@ -44,6 +45,8 @@ PAPER_TABLE1 = {
     "16_11": (533, 0, 0, 0, 0),
     "Average": (19856, 151, 170, 541, 457),
 }
+# The sequences of the paper's Table 1.
+PAPER_SEQUENCES = tuple(name for name in PAPER_TABLE1 if name != "Average")
 
 
 def joint_errors_mm(estimate: Float[np.ndarray, "F J 3"], truth: Float[np.ndarray, "F J 3"]) -> Float[np.ndarray, "F J"]:
@@ -131,45 +134,94 @@ def build_metrics(per_sequence: Mapping[str, Mapping], timing_ms: Mapping[str, f
     return {"sequences": sequences, "total": total, "timing_ms": dict(timing_ms or {})}
 
 
+def paper_totals(sequences: Iterable[str]) -> tuple[int, ...] | None:
+    """The paper's frames and limb errors summed over those of ``sequences`` in its Table 1 (None
+    when there are none): over all ten, its "Average" row."""
+    rows = [PAPER_TABLE1[s] for s in dict.fromkeys(sequences) if s in PAPER_SEQUENCES]
+    return tuple(int(sum(column)) for column in zip(*rows)) if rows else None
+
+
+def _row(name: str, frames: int, limb_errors: Mapping, paper: tuple[int, ...] | None, covers: list[str]) -> dict:
+    row = {"sequence": name, "frames": int(frames), "covers": covers}
+    for joint in LIMB_JOINTS:
+        row[joint] = int(limb_errors[joint])
+        row[f"{joint}_pct"] = 100.0 * limb_errors[joint] / frames if frames else 0.0
+    if paper is not None:
+        row["paper_frames"] = paper[0]
+        for k, joint in enumerate(LIMB_JOINTS):
+            row[f"paper_{joint}"] = paper[1 + k]
+            row[f"paper_{joint}_pct"] = 100.0 * paper[1 + k] / paper[0]
+    return row
+
+
+def _pooled(metrics: Mapping, names: list[str]) -> tuple[int, dict]:
+    blocks = [metrics["sequences"][n] for n in names]
+    return sum(b["frames"] for b in blocks), {j: sum(b["limb_errors"][j] for b in blocks) for j in LIMB_JOINTS}
+
+
 def table1_rows(metrics: Mapping) -> list[dict]:
-    """Rows of the paper's Table 1 with our numbers beside the paper's (missing sequences omitted)."""
+    """Rows of the paper's Table 1, ours with the paper's beside them only for the same sequences.
+
+    One row per sequence of the run (the paper's numbers beside a Table 1 sequence, none beside any
+    other), then, when the run has more than one sequence, pooled rows (frames and limb errors
+    summed, percentages of the pooled frames, as the paper's "Average"): over the run's Table 1
+    sequences beside the paper's sums over the same sequences (``Average`` when they are all ten,
+    else ``Average (k of 10 Table 1 sequences)``), and over all the run's sequences without the
+    paper's when that is another set (``Average (all n sequences)``; ``Average (n sequences)`` for
+    a run without Table 1 sequences). ``covers``: the sequences a row pools.
+    """
+    names = list(metrics["sequences"])
     rows = []
-    for name, block in list(metrics["sequences"].items()) + [("Average", metrics["total"])]:
-        row = {"sequence": name, "frames": block["frames"]}
-        for joint in LIMB_JOINTS:
-            row[f"{joint}"] = block["limb_errors"][joint]
-            row[f"{joint}_pct"] = 100.0 * block["limb_error_rate"][joint]
-        paper = PAPER_TABLE1.get(name)
-        if paper is not None:
-            row["paper_frames"] = paper[0]
-            for k, joint in enumerate(LIMB_JOINTS):
-                row[f"paper_{joint}"] = paper[1 + k]
-                row[f"paper_{joint}_pct"] = 100.0 * paper[1 + k] / paper[0]
-        rows.append(row)
+    for name in names:
+        block = metrics["sequences"][name]
+        paper = PAPER_TABLE1[name] if name in PAPER_SEQUENCES else None
+        rows.append(_row(name, block["frames"], block["limb_errors"], paper, [name]))
+    if len(names) < 2:
+        return rows
+    table1 = [n for n in names if n in PAPER_SEQUENCES]
+    if len(table1) > 1:
+        label = "Average" if set(table1) == set(PAPER_SEQUENCES) else f"Average ({len(table1)} of {len(PAPER_SEQUENCES)} Table 1 sequences)"
+        rows.append(_row(label, *_pooled(metrics, table1), paper_totals(table1), table1))
+    if len(table1) < len(names):
+        label = f"Average (all {len(names)} sequences)" if table1 else f"Average ({len(names)} sequences)"
+        rows.append(_row(label, *_pooled(metrics, names), None, names))
     return rows
 
 
+def _has_paper(rows: list[dict]) -> bool:
+    return any("paper_frames" in row for row in rows)
+
+
 def table1_markdown(metrics: Mapping) -> str:
-    """Table 1 as Markdown: ours (count and %), then the paper's, per limb."""
-    head = "| sequence | frames | " + " | ".join(f"{j} ours | {j} paper" for j in LIMB_JOINTS) + " |"
-    lines = [head, "|" + "---|" * (2 + 2 * len(LIMB_JOINTS))]
-    for row in table1_rows(metrics):
+    """Table 1 as Markdown: ours (count and %) per limb, and the paper's beside ours where
+    :func:`table1_rows` gives them (no paper columns when no row has them)."""
+    rows = table1_rows(metrics)
+    paper = _has_paper(rows)
+    if paper:
+        head = "| sequence | frames | paper frames | " + " | ".join(f"{j} ours | {j} paper" for j in LIMB_JOINTS) + " |"
+        lines = [head, "|" + "---|" * (3 + 2 * len(LIMB_JOINTS))]
+    else:
+        head = "| sequence | frames | " + " | ".join(f"{j} ours" for j in LIMB_JOINTS) + " |"
+        lines = [head, "|" + "---|" * (2 + len(LIMB_JOINTS))]
+    for row in rows:
         cells = [row["sequence"], str(row["frames"])]
+        if paper:
+            cells.append(str(row["paper_frames"]) if "paper_frames" in row else "–")
         for joint in LIMB_JOINTS:
             cells.append(f"{row[joint]} ({row[joint + '_pct']:.1f}%)")
-            if "paper_frames" in row:
-                cells.append(f"{row['paper_' + joint]} ({row['paper_' + joint + '_pct']:.1f}%)")
-            else:
-                cells.append("–")
+            if paper:
+                cells.append(f"{row['paper_' + joint]} ({row['paper_' + joint + '_pct']:.1f}%)" if "paper_frames" in row else "–")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def table1_csv(metrics: Mapping) -> str:
+    """Table 1 as CSV, the columns of :func:`table1_rows` (paper columns only when a row has them)."""
     rows = table1_rows(metrics)
-    keys = ["sequence", "frames"] + [f"{j}{s}" for j in LIMB_JOINTS for s in ("", "_pct")] + ["paper_frames"] + [
-        f"paper_{j}{s}" for j in LIMB_JOINTS for s in ("", "_pct")]
+    keys = ["sequence", "frames"] + [f"{j}{s}" for j in LIMB_JOINTS for s in ("", "_pct")]
+    if _has_paper(rows):
+        keys += ["paper_frames"] + [f"paper_{j}{s}" for j in LIMB_JOINTS for s in ("", "_pct")]
     out = [",".join(keys)]
     for row in rows:
-        out.append(",".join("" if row.get(k) is None else (f"{row[k]:.3f}" if isinstance(row.get(k), float) else str(row.get(k, ""))) for k in keys))
+        out.append(",".join("" if row.get(k) is None else (f"{row[k]:.3f}" if isinstance(row[k], float) else str(row[k])) for k in keys))
     return "\n".join(out) + "\n"

@@ -52,10 +52,74 @@ def test_joints_within_curve_counts_joint_estimates():
     assert evaluate.joints_within_curve(np.zeros((0, len(JOINTS))), np.zeros(0, bool), [50]).tolist() == [0.0]
 
 
+def _metrics(frames_and_hand_r_errors: dict) -> dict:
+    """metrics of sequences given as name -> (frames, frames with a right-hand error of 150 mm)."""
+    per_sequence = {}
+    for name, (n, bad) in frames_and_hand_r_errors.items():
+        errors = np.zeros((n, len(JOINTS)))
+        errors[:bad, HAND_R] = 150.0
+        per_sequence[name] = {"errors_mm": errors, "ok": np.ones(n, bool)}
+    return evaluate.build_metrics(per_sequence)
+
+
 def test_table1_has_paper_numbers_beside_ours():
-    errors = np.zeros((10, len(JOINTS)))
-    metrics = evaluate.build_metrics({"13_29": {"errors_mm": errors, "ok": np.ones(10, bool)}})
+    rows = evaluate.table1_rows(_metrics({"13_29": (10, 0)}))
+    # One sequence: its row beside the paper's row for it, and no average.
+    assert [r["sequence"] for r in rows] == ["13_29"]
+    assert rows[0]["paper_frames"] == 4591 and rows[0]["paper_HandR"] == 172
+    md = evaluate.table1_markdown(_metrics({"13_29": (10, 0)}))
+    assert "| 13_29 | 10 | 4591 | 0 (0.0%) | 75 (1.6%)" in md
+    assert "19856" not in md and "Average" not in md
+
+
+def test_table1_average_of_a_subset_is_set_beside_the_paper_s_same_sequences():
+    metrics = _metrics({"02_01": (10, 1), "16_11": (30, 3)})
     rows = evaluate.table1_rows(metrics)
-    assert rows[0]["paper_HandR"] == 172 and rows[-1]["sequence"] == "Average"
+    assert [r["sequence"] for r in rows] == ["02_01", "16_11", "Average (2 of 10 Table 1 sequences)"]
+    average = rows[-1]
+    # Ours pooled: 4 right-hand errors in 40 frames; the paper's pooled over 02_01 and 16_11 only:
+    # 342 + 533 frames, 10 + 0 right-hand and 47 + 0 left-hand errors.
+    assert (average["frames"], average["HandR"], average["HandR_pct"]) == (40, 4, 10.0)
+    assert (average["paper_frames"], average["paper_HandR"], average["paper_HandL"]) == (875, 10, 47)
+    assert average["paper_HandL_pct"] == pytest.approx(100 * 47 / 875)
+    assert average["covers"] == ["02_01", "16_11"]
     md = evaluate.table1_markdown(metrics)
-    assert "| 13_29 | 10 | 0 (0.0%) | 75 (1.6%)" in md
+    assert "| Average (2 of 10 Table 1 sequences) | 40 | 875 | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 4 (10.0%) | 10 (1.1%)" in md
+    assert "19856" not in md
+
+
+def test_table1_average_of_all_ten_sequences_is_the_paper_s_average():
+    metrics = _metrics({name: (2, 0) for name in evaluate.PAPER_SEQUENCES})
+    average = evaluate.table1_rows(metrics)[-1]
+    assert average["sequence"] == "Average" and average["frames"] == 20
+    assert (average["paper_frames"], *(average[f"paper_{j}"] for j in ("FootR", "FootL", "HandR", "HandL"))) == \
+        evaluate.PAPER_TABLE1["Average"]
+
+
+def test_table1_without_table1_sequences_has_no_paper_column():
+    for names in (["builtin"], ["07_01", "08_02"]):
+        metrics = _metrics({name: (5, 1) for name in names})
+        rows = evaluate.table1_rows(metrics)
+        assert not any(k.startswith("paper") for row in rows for k in row)
+        md = evaluate.table1_markdown(metrics)
+        csv = evaluate.table1_csv(metrics)
+        assert "paper" not in md and "paper" not in csv
+        assert md.splitlines()[0] == "| sequence | frames | FootR ours | FootL ours | HandR ours | HandL ours |"
+    assert [r["sequence"] for r in rows] == ["07_01", "08_02", "Average (2 sequences)"]
+    assert rows[-1]["HandR"] == 2 and rows[-1]["frames"] == 10
+
+
+def test_table1_mixed_run_pools_the_table1_sequences_apart():
+    """A Table 1 sequence and another: the paper's row beside the Table 1 sequence only, and the
+    pooled row over both without the paper's numbers."""
+    rows = evaluate.table1_rows(_metrics({"16_11": (4, 0), "07_01": (6, 3)}))
+    assert [r["sequence"] for r in rows] == ["16_11", "07_01", "Average (all 2 sequences)"]
+    assert "paper_frames" in rows[0] and "paper_frames" not in rows[1] and "paper_frames" not in rows[2]
+    assert rows[2]["HandR"] == 3 and rows[2]["HandR_pct"] == 30.0
+    rows = evaluate.table1_rows(_metrics({"16_11": (4, 0), "13_29": (4, 1), "07_01": (6, 3)}))
+    assert [r["sequence"] for r in rows][-2:] == ["Average (2 of 10 Table 1 sequences)", "Average (all 3 sequences)"]
+    assert rows[-2]["paper_frames"] == 533 + 4591 and "paper_frames" not in rows[-1]
+    csv_text = evaluate.table1_csv(_metrics({"16_11": (4, 0), "07_01": (6, 3)}))
+    header, first, second, _ = csv_text.splitlines()
+    assert header.split(",")[-9] == "paper_frames"
+    assert first.split(",")[-9] == "533" and second.split(",")[-9] == ""
