@@ -78,7 +78,7 @@ mask (:func:`_stored`). Pinhole cameras project voxels with the 3 x 4 matrix K [
 division per coordinate, so the test of a voxel in all cameras is one fused loop with nothing
 stored; a rig with lens distortion applies ``camera._distort`` (the polynomial of
 :func:`jaxskel.camera.project_points_jax`) in every camera. ``project_points_jax`` itself is not
-called in the kernels: its ``(P, 3) @ (3, 3)`` product ran 30x slower than the element-wise form.
+called in the kernels: XLA runs its ``(P, 3) @ (3, 3)`` product far slower than the element-wise form.
 
 A NumPy peer with precomputed projections
 -----------------------------------------

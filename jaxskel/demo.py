@@ -1,60 +1,66 @@
 """``jaxskel demo``: the whole pipeline on the built-in walk, no download needed.
 
-Renders the procedural walk from a 10-camera ring, carves, scoops, labels and fits every 8th frame,
-scores the estimate against the walk's own joints, and writes ``metrics.json`` (the evaluation
-format), ``frames/builtin.csv`` and figures: one frame's silhouettes beside its carved hull, the
-skeletal graph with the labelled nodes, and the estimated and true skeletons; Fig. 3a/3b-style
-error plots.
+The demo is ``jaxskel run configs/demo.yaml`` run from the package: :data:`DEMO_YAML` holds that
+config's values (a test checks that both load to the same config), and the same runner
+(:func:`jaxskel.experiment.run_evaluation`) renders the procedural walk from a 10-camera ring,
+carves, scoops, labels and fits every 4th frame, scores the estimates against the walk's own joints
+and writes ``metrics.json``, ``frames/builtin.csv``, Table 1 and the same figures under the same
+names (``figures/fig3a_joint_errors.png``, ``fig3b_joints_within.png``, ``fig4a_handL_builtin.png``,
+``runtime.png``). The demo adds ``figures/frame.png``: the walk's middle frame, its silhouettes beside
+its carved hull, the skeletal graph with the labelled nodes, and the estimated and true skeletons.
+It always starts afresh (earlier results in its folder are replaced).
 """
 
 from __future__ import annotations
 
-import json
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from jaxskel import batch, evaluate, viz
-from jaxskel.config import DataConfig, ExperimentConfig, RigConfig, dump_config
-from jaxskel.skeleton import JOINTS, LABELLED_JOINTS
+from jaxskel import batch, viz
+from jaxskel.config import ExperimentConfig, load_config
+from jaxskel.skeleton import LABELLED_JOINTS
 
-DEMO_FRAME_STEP = 8
+# The values of configs/demo.yaml (tests/test_demo.py checks that the two load to the same config).
+DEMO_YAML = """\
+name: demo
+experiment: evaluate
+data:
+  source: builtin
+  builtin_seconds: 4.0
+  frame_step: 4
+rig:
+  n_cameras: 10
+grid:
+  shape: [96, 96, 128]
+  voxel_size: 0.015
+"""
 
 
 def demo_config(n_cameras: int = 10) -> ExperimentConfig:
-    return ExperimentConfig(name="demo", data=DataConfig(source="builtin", frame_step=DEMO_FRAME_STEP),
-                            rig=RigConfig(n_cameras=n_cameras), workers=1)
+    """configs/demo.yaml's config, with a ring of ``n_cameras`` cameras."""
+    overrides = [] if n_cameras == 10 else [f"rig.n_cameras={n_cameras}"]
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "demo.yaml"
+        path.write_text(DEMO_YAML)
+        return load_config(path, overrides)
 
 
-def run_demo(out_dir: Path = Path("out/demo"), n_cameras: int = 10) -> dict:
+def run_demo(out_dir: Path = Path("out/demo"), n_cameras: int = 10, progress: bool = True) -> dict:
+    from jaxskel import experiment
+
     out_dir = Path(out_dir)
-    for stale in ("chunks", "frames"):  # the demo always runs afresh
+    for stale in ("chunks", "frames", "figures"):
         shutil.rmtree(out_dir / stale, ignore_errors=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.yaml").unlink(missing_ok=True)
     config = demo_config(n_cameras)
-    dump_config(config, out_dir / "config.yaml")
-    per_sequence = batch.run_batch(config, out_dir, workers=1, progress=True)
-    metrics = evaluate.build_metrics(per_sequence, batch.median_timing(per_sequence))
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    seq = per_sequence["builtin"]
-    figures = out_dir / "figures"
-    if seq["ok"].any():
-        viz.fig3a_boxplots(seq["errors_mm"], seq["ok"], figures / "joint_errors.png")
-    viz.fig3b_within_curve(seq["errors_mm"], seq["ok"], figures / "joints_within.png")
-    frame_path = _frame_figure(config, figures / "frame.png")
-    total = metrics["total"]
-    print(f"\njaxskel demo: built-in walk, {total['frames']} frames, {n_cameras} cameras, "
-          f"{total['failed']} failed; statuses {total.get('status_counts', {})}")
-    print("per-joint error [mm]     median    p95")
-    for joint in JOINTS:
-        stats = total["joint_error_mm"][joint]
-        if stats["median"] is not None:
-            print(f"  {joint:<10}           {stats['median']:7.1f} {stats['p95']:7.1f}")
-    print(f"joints within 50 / 100 mm: {total['joints_within']['50']:.1%} / {total['joints_within']['100']:.1%}; "
-          f"frames with all joints within: {total['all_joints_within']['50']:.1%} / {total['all_joints_within']['100']:.1%}")
-    print("median ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["timing_ms"].items()))
-    print(f"wrote {out_dir / 'metrics.json'}, {frame_path} and {figures}")
+    metrics = experiment.run_evaluation(config, out_dir, workers=1, progress=progress)
+    frame_path = _frame_figure(config, out_dir / "figures" / "frame.png")
+    if progress:
+        print(f"jaxskel demo: built-in walk, {n_cameras} cameras; wrote {out_dir / 'metrics.json'}, {frame_path} "
+              f"and the figures in {out_dir / 'figures'}")
     return metrics
 
 

@@ -1,10 +1,10 @@
 """Speed of the skeletal-graph stage: jaxskel's voxel scooping against kimimaro (TEASAR) and
 scikit-image's ``skeletonize`` (Lee), in the same process, on the same body-sized volumes.
 
-Until carved hulls of CMU frames are wired in, the volumes are synthetic voxel bodies (``synthetic_body``:
-ellipsoid head, torso and pelvis, capsule limbs, in a T pose, a walking pose and a pose with a hand on
-the hip) on the paper's grid (96 x 96 x 128 voxels of 15 mm), 20-40k occupied voxels each. The tests
-use the same generator.
+Volumes (``--source``): ``synthetic`` voxel bodies (``synthetic_body``: ellipsoid head, torso and
+pelvis, capsule limbs, in a T pose, a walking pose and a pose with a hand on the hip; the tests use
+the same generator) on the paper's grid (96 x 96 x 128 voxels of 15 mm), 20-40k occupied voxels
+each; or ``cmu``, carved hulls of CMU frames (:func:`cmu_hulls`, needs the data).
 
     jaxskel bench --stages scoop    (or python -m jaxskel.bench.scoop [--quick] [--source synthetic|cmu] [--out FILE])
 

@@ -1,0 +1,31 @@
+"""``jaxskel demo`` is ``jaxskel run configs/demo.yaml``: the same config, frames and figure names."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from jaxskel import demo, experiment
+from jaxskel.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO = REPO / "configs" / "demo.yaml"
+
+
+def test_the_demo_runs_configs_demo_yaml():
+    assert demo.demo_config() == load_config(DEMO)
+    assert demo.demo_config(6) == load_config(DEMO, ["rig.n_cameras=6"])
+
+
+@pytest.mark.slow
+def test_demo_and_run_evaluate_the_same_frames_into_the_same_files(tmp_path, monkeypatch):
+    short = ["data.builtin_seconds=1.0", "data.frame_step=10", "report_timing=false"]
+    monkeypatch.setattr(demo, "DEMO_YAML", demo.DEMO_YAML.replace("builtin_seconds: 4.0", "builtin_seconds: 1.0")
+                        .replace("frame_step: 4", "frame_step: 10") + "report_timing: false\n")
+    shown = demo.run_demo(tmp_path / "demo", progress=False)
+    ran = experiment.run_config(DEMO, overrides=short, out_dir=tmp_path / "run", workers=1, progress=False)
+    assert shown == ran
+    assert (tmp_path / "demo" / "frames" / "builtin.csv").read_text() == (tmp_path / "run" / "frames" / "builtin.csv").read_text()
+    figures = {p.name for p in (tmp_path / "demo" / "figures").iterdir()}
+    assert figures == {p.name for p in (tmp_path / "run" / "figures").iterdir()} | {"frame.png"}
+    assert json.loads((tmp_path / "demo" / "metrics.json").read_text()) == json.loads((tmp_path / "run" / "metrics.json").read_text())
