@@ -100,9 +100,9 @@ def prune_graph(
         return graph
     tree = _PruneTree.of(graph)
     threshold = _short_thresholds(graph, prune_factor, min_length)
-    rise = _rise_on_upper_body(graph, rise_weight, upper_body)
+    height, rise = _rise_on_upper_body(graph, rise_weight, upper_body)
     discount = _cut_loop_discounts(graph, tree, cut_weight, cut_gap, min_end_nodes)
-    return _remove_short_branches(graph, tree, threshold, rise, discount, min_end_nodes)
+    return _remove_short_branches(graph, tree, threshold, height, rise, discount, min_end_nodes)
 
 
 def _check_prune_params(prune_factor, min_length, min_end_nodes, rise_weight, upper_body, cut_weight, cut_gap):
@@ -145,17 +145,6 @@ class _PruneTree:
         ends = {i for i in range(1, n) if degree[i] == 1}
         return cls(graph.parent.tolist(), step.tolist(), degree, ends, len(ends) + (degree[0] <= 1))
 
-    def branch(self, end: int) -> tuple[float, int]:
-        """The length of the end branch of ``end`` and the node where it stops: the nearest
-        junction (degree >= 3), or the root when there is none (the root's own branch)."""
-        parent, step, degree = self.parent, self.step, self.degree
-        length, j = 0.0, end
-        while True:
-            length += step[j]
-            j = parent[j]
-            if j == 0 or degree[j] >= 3:
-                return length, j
-
 
 def _short_thresholds(graph: SkeletalGraph, prune_factor: float, min_length: float) -> list[float]:
     """The paper's rule, per junction node: a branch hanging from node j is short when shorter than
@@ -167,21 +156,20 @@ def _rise_on_upper_body(graph: SkeletalGraph, rise_weight: float, upper_body: fl
     """Addition to the paper: the rank of a short branch from end ``e`` to junction ``j`` rises by
     ``rise_weight`` times the height ``e`` rises above ``j`` (negative when it hangs below), where
     ``j`` lies on the upper body: higher than ``upper_body`` times the root's height above the
-    graph's lowest node (z is up). Returns ``rise(e, j)``; ``rise_weight=0`` turns it off.
+    graph's lowest node (z is up). Returns the node heights and each node's weight as a junction
+    (``rise_weight`` on the upper body, else 0): the rank takes ``weight[j] * (height[e] -
+    height[j])``. ``rise_weight=0`` turns it off.
 
     Why: when tucked arms merge with the chest into one blob, its hands and elbows are all short
     branches of about the same length; the elbows hang down from the blob and the hands, held up
     to the face or chest, rise from it. Below the hips the rank stays the length: where a foot
     splits at the ankle, the real foot is the branch that points down, and a hand hanging by the
     thigh leaves the body at the hip."""
-    height = graph.positions[:, 2].tolist()
+    z = graph.positions[:, 2]
+    height = z.tolist()
     lowest = min(height)
     upper_from = lowest + upper_body * (height[0] - lowest)
-
-    def rise(e: int, j: int) -> float:
-        return rise_weight * (height[e] - height[j]) if height[j] > upper_from else 0.0
-
-    return rise
+    return height, ((z > upper_from) * float(rise_weight)).tolist()
 
 
 def _cut_loop_discounts(graph: SkeletalGraph, tree: _PruneTree, cut_weight: float, cut_gap: float,
@@ -201,22 +189,29 @@ def _cut_loop_discounts(graph: SkeletalGraph, tree: _PruneTree, cut_weight: floa
     return discount
 
 
-def _remove_short_branches(graph: SkeletalGraph, tree: _PruneTree, threshold: list[float], rise, discount,
-                           min_end_nodes: int) -> SkeletalGraph:
-    """Remove the short branch of lowest rank (``length + rise(e, j) - discount[e]``), one at a time,
-    until none is short or ``min_end_nodes`` end nodes are left; the graph without them."""
+def _remove_short_branches(graph: SkeletalGraph, tree: _PruneTree, threshold: list[float], height: list[float],
+                           rise: list[float], discount: dict[int, float], min_end_nodes: int) -> SkeletalGraph:
+    """Remove the short branch of lowest rank, one at a time, until none is short or
+    ``min_end_nodes`` end nodes are left; the graph without them. The rank of the branch from end
+    ``e`` to junction ``j``: ``length + rise[j] * (height[e] - height[j]) - discount[e]`` (with the
+    additions off, its length)."""
     n = graph.n_nodes
     alive = [True] * n
     owner = list(range(n))  # removed node -> the junction its branch hung from
-    ends, degree, parent = tree.ends, tree.degree, tree.parent
-    while tree.n_ends > min_end_nodes:
+    ends, degree, parent, step, n_ends = tree.ends, tree.degree, tree.parent, tree.step, tree.n_ends
+    while n_ends > min_end_nodes:
         best = None
         for e in ends:
-            length, j = tree.branch(e)
+            length, j = 0.0, e
+            while True:  # up the end branch to the nearest junction (degree >= 3) or the root
+                length += step[j]
+                j = parent[j]
+                if j == 0 or degree[j] >= 3:
+                    break
             if degree[j] < 3:  # reached the root without a junction: the root's branch
                 continue
             if length < threshold[j]:
-                rank = length + rise(e, j) - discount[e]
+                rank = length + rise[j] * (height[e] - height[j]) - discount[e]
                 if best is None or rank < best[0]:
                     best = (rank, e, j)
         if best is None:
@@ -229,7 +224,7 @@ def _remove_short_branches(graph: SkeletalGraph, tree: _PruneTree, threshold: li
             j = parent[j]
         degree[junction] -= 1  # stays >= 2: the junction never becomes an end node
         ends.discard(e)
-        tree.n_ends -= 1
+        n_ends -= 1
     if all(alive):
         return graph
     return _without(graph, np.asarray(alive), np.array(owner))
