@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxskel import fit  # noqa: E402
+from jaxskel import fit, fit_init  # noqa: E402
 from jaxskel.skeleton import BONES, JOINTS, Template, random_pose, symmetric_template  # noqa: E402
 
 SUBJECT_LEFT = {  # metres, z up: a 1.78 m adult
@@ -64,7 +64,7 @@ def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: fl
         graph, lab, m = frame
         # The initialisation uses the current lengths but is not differentiated: the implicit
         # adjoint gives the fitted pose's dependence on the lengths whatever the start.
-        init = jax.lax.stop_gradient(fit.init_joints_from_labels(lab, subject, graph, m, bone_lengths=lengths))
+        init = jax.lax.stop_gradient(fit_init.init_joints_from_labels(lab, subject, graph, m, bone_lengths=lengths))
         res = fit.fit_joints(graph, lengths, init, lab, m, params)
         return res.loss, res
 

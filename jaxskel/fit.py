@@ -1,32 +1,38 @@
 """Skeleton refinement (paper §3.3): fit the template skeleton to the skeletal graph.
 
 The paper initialises its skeleton model from the seven labelled graph nodes (head, hands, feet,
-neck, pelvis) and then refines the joints "until it fits to the graph" while the bones keep the
-template's lengths, attracting the bones to the skeletal graph (instead of to the medial surface
-as in its reference [3]). Here that refinement is a nonlinear least-squares problem solved with
-optimistix's Levenberg-Marquardt:
+neck, pelvis; :mod:`jaxskel.fit_init`) and then refines the joints "until it fits to the graph"
+while the bones keep the template's lengths, attracting the bones to the skeletal graph (instead of
+to the medial surface as in its reference [3]). Here that refinement is a nonlinear least-squares
+problem solved with optimistix's Levenberg-Marquardt:
 
 * Parameters: the pelvis position and two numbers ``(a_b, c_b)`` per bone (31 in all), the bone's
   direction in a chart around its initial direction ``u_b``: ``w_b = a_b t_b + c_b s_b`` with
   ``t_b, s_b`` perpendicular to ``u_b``, and ``d_b = cos|w_b| u_b + sin|w_b| w_b / |w_b|`` (the
   exponential map: every direction up to half a turn from the start, smooth). Joints follow
   by forward kinematics, ``child = parent + length_b * d_b``, so every bone has exactly the
-  template's length whatever the solver does. A free 3-vector per bone (45 numbers) needed a gauge
-  residual against its scale, and made every step's normal equations (J^T J, Cholesky) 2-3 times
-  larger: on CPU those dominate a step.
+  template's length whatever the solver does, with no gauge residual and small normal equations
+  (31 x 31) per step.
 * Bone residuals: each bone is sampled at ``samples_per_bone`` interior points, and each sample is
   attracted to the nearest edge of the skeletal graph (the 3-vector from the closest point of that
   edge). The nearest edge is chosen inside the residual, among the ``candidates_per_bone`` edges
   nearest to the bone in the initial pose; the choice carries no gradient, the distance to the
-  chosen edge does (the gradient of a min, right almost everywhere). Each bone looks only at its
-  own branch of the graph, and an arm only at its branch off the trunk, and only where that part
-  is about as long as the arm (``FitParams.free_arm_length``): an arm hanging against the torso
-  has no branch of its own in the hull's graph.
+  chosen edge does (the gradient of a min, right almost everywhere).
 * Label residuals: the end joints (Head, HandL, HandR, FootL, FootR) are attracted to their
   labelled nodes, Neck and Pelvis more weakly (eq. 6 places them only roughly).
 * Robustness: every residual vector passes through a Huber weight (``huber_delta``): plain least
   squares within ``huber_delta`` of its target, a pull that grows only linearly beyond, so a
   spurious branch or a wrong label cannot drag the skeleton far.
+
+Additions beyond the paper, each switched off by one :class:`FitParams` value:
+
+* ``branches=False``: every edge attracts every bone; on (default), each bone looks only at its
+  own branch of the graph, the tree path between the labelled nodes it belongs between.
+* ``free_arm_length=0``: the arms are drawn to their whole branch; above 0, an arm is drawn only to
+  its branch off the trunk, and only where that part is about as long as the arm: an arm hanging
+  against the torso has no branch of its own in the hull's graph.
+* ``elbow_hold_weight=0``: no pull of such an arm's elbow towards its initial position.
+* ``girdle_prior_weight=0``: no pull of the shoulders and hips towards their initial offsets.
 
 Shapes are fixed (15 joints, 14 bones, ``M`` padded graph nodes) and every float (weights, bone
 lengths, tolerances, the graph, the labels) is traced, so a whole sequence compiles once;
@@ -35,7 +41,7 @@ respect to the bone lengths, the graph's node positions and the labels. Failures
 optimistix result code is kept per frame.
 
 Static (recompiles when changed): ``M``, ``samples_per_bone``, ``candidates_per_bone``,
-``max_steps``, ``solver``, ``linear_solver``. Traced: everything else.
+``branches``, ``max_steps``, ``solver``, ``linear_solver``. Traced: everything else.
 """
 
 from __future__ import annotations
@@ -53,17 +59,36 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from jaxskel.errors import InputError, describe_array
+from jaxskel.fit_common import (
+    ARM_BONES,
+    ARM_OF_BONE,
+    BONE_CHILD,
+    BONE_PARENT,
+    ELBOW_BONES,
+    ELBOWS,
+    LABEL_JOINT,
+    N_BONES,
+    N_JOINTS,
+    N_LABELS,
+    PELVIS,
+    TRUNK,
+    argmin_last,
+    bone_lengths_of,
+    check_array,
+    check_graph,
+    dot3,
+    edge_lengths,
+    graph_segments,
+    init_inputs,
+    label_paths,
+    mask_or_default,
+    norm3,
+    template_lengths,
+)
+from jaxskel.fit_init import InitParams, init_one
 from jaxskel.graph import PaddedGraph
 from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, Template
 
-N_JOINTS = len(JOINTS)
-N_BONES = len(BONES)
-N_LABELS = len(LABELLED_JOINTS)
-
-_PELVIS = JOINT_INDEX["Pelvis"]
-_BONE_PARENT = np.array([p for p, _ in BONES], dtype=np.int32)
-_BONE_CHILD = np.array([c for _, c in BONES], dtype=np.int32)
-_LABEL_JOINT = np.array([JOINT_INDEX[j] for j in LABELLED_JOINTS], dtype=np.int32)
 _IS_END_LABEL = np.array([j not in ("Neck", "Pelvis") for j in LABELLED_JOINTS])
 # Bones of the shoulder and hip girdles: in a real skeletal graph the torso is one chain and these
 # short sideways bones lie off it, so they are attracted more weakly.
@@ -76,7 +101,7 @@ def _ancestor_matrix() -> np.ndarray:
     bone_of_child = {c: b for b, (_, c) in enumerate(BONES)}
     for j in range(N_JOINTS):
         k = j
-        while k != _PELVIS:
+        while k != PELVIS:
             b = bone_of_child[k]
             a[j, b] = 1.0
             k = BONES[b][0]
@@ -86,84 +111,70 @@ def _ancestor_matrix() -> np.ndarray:
 _ANCESTORS = _ancestor_matrix()
 
 SOLVERS = ("levenberg_marquardt", "gauss_newton", "dogleg")
-# FitParams.free_arm_length's default (see there).
-FREE_ARM_LENGTH = 0.85
 
 
 class FitParams(eqx.Module):
     """Weights and solver settings of the skeleton fit.
 
     Float fields are traced (sweeping them does not recompile); fields marked static are part of
-    the compiled program.
-
-    - ``bone_weight`` (1.0): weight of each bone sample's pull towards the nearest graph edge.
-    - ``girdle_weight`` (0.5): the same for the four shoulder/hip bones, which in a real graph lie
-      beside the torso chain rather than on it.
-    - ``end_weight`` (2.0): pull of Head, HandL, HandR, FootL, FootR towards their labelled nodes.
-    - ``inner_weight`` (0.3): pull of Neck and Pelvis towards their labelled nodes (weak: eq. 6
-      places them only roughly).
-    - ``huber_delta`` (0.05 m): residual distance beyond which the pull grows linearly, not
-      quadratically.
-    - ``girdle_prior_weight`` (0 = off; the pipeline uses 1.0): pull of the shoulders (from the
-      neck) and hips (from the pelvis) towards their offsets in the initial pose. Where the arms hang against the torso the
-      scooped graph has no upper arms, and without this prior the upper arms, drawn to the nearest
-      edges, fold the shoulders across the chest (measured on CMU hulls: shoulders ~27 cm off after
-      the fit although the initialisation had them within ~3 cm). It biases the girdle towards the
-      initialisation, so it is off for graphs that do show the upper arms.
-    - ``free_arm_length`` (0.85; with ``branches``): the upper arm and forearm are drawn to their
-      branch less the trunk (the graph path head -> pelvis), and only where that part of the
-      branch is at least this many times the arm's length (upper arm + forearm). A free arm's
-      branch leaves the trunk at the shoulders and is longer than the arm; an arm hanging by the
-      torso merges with it in the hull, and its branch leaves the trunk near the hand, a stub that
-      would fold the arm onto the spine (the elbows' estimates lay 9-24 cm to the inside of the
-      mocap elbows). Measured on every 20th frame of the Table 1 sequences (977 frames): elbows'
-      median errors 168 / 100 -> 83 / 68 mm, shoulders' 69 / 63 -> 45 / 46 mm, all joints within
-      100 mm in 25.4 -> 37.2 % of frames (0.7: 32.9 %; 0.8-0.9: 36.7-37.3 %; on the frames between,
-      25.2 -> 36.4-37.8 %). 0: every bone drawn to its whole branch, as before.
-    - ``elbow_hold_weight`` (0.3, a multiple of ``bone_weight``): pull of the elbow of an arm drawn
-      to no edge towards its initial position (where the initialisation hangs it). Without it the
-      elbow's turn about the shoulder-hand axis is a flat direction of the loss, and the solver ran
-      out of steps in 46 of those 977 frames (1 with 0.1-1.0, at the same errors).
-    - ``rtol`` (3e-2), ``atol`` (3e-3 m): optimistix's termination tolerances (on the parameters
-      and on the residuals). On real graphs Gauss-Newton converges only linearly (large residuals
-      remain: arms without graph edges, the girdle prior), and the last steps creep along flat
-      directions that do not bring the joints closer to the truth. Measured on 134 pipeline frames
-      of the Table 1 sequences against the mocap joints: 3e-3 / 3e-4 took 14 steps (median; 27 at
-      the 90th percentile) for a median joint error of 42.2 mm, 1e-2 / 1e-3 10 steps and 42.2 mm,
-      3e-2 / 3e-3 8 steps (15) and 41.7 mm; a tight solve (1e-6) took 46 steps for 42.2 mm. On
-      synthetic graphs 3e-2 stops within 1.1 mm of the tight solve.
-    - ``samples_per_bone`` (static, 3): sample points per bone, at ``(k + 0.5) / K`` of its length.
-      On 134 pipeline frames of the Table 1 sequences 3 samples instead of 5 cut the fit's time by
-      ~15 % and lowered the median joint error against the mocap joints from 41.7 to 40.0 mm
-      (shoulders 86 -> 76 mm): fewer samples near a bone's ends pull it less towards the torso's
-      edges where the graph has no upper arm.
-    - ``candidates_per_bone`` (static, 32): graph edges nearest to each bone of the initial pose
-      among which its samples look for their nearest edge (at most ``M``).
-    - ``branches`` (static, True): attract each bone only to its branch of the graph, the tree
-      path between the labelled nodes it belongs between (arm and shoulder bones: head to hand;
-      leg and hip bones: pelvis to foot; spine and neck: head to pelvis), so that an arm lying
-      against the torso is not pulled onto it. False: every edge attracts every bone.
-    - ``max_steps`` (static, 50): step budget; running out gives ``nonlinear_max_steps_reached``.
-    - ``solver`` (static, ``"levenberg_marquardt"``): one of :data:`SOLVERS`.
-    - ``linear_solver`` (static, ``"cholesky"``): ``"cholesky"`` (normal equations) or ``"qr"``.
+    the compiled program. Weights are relative: each residual is a distance in m times its weight.
     """
 
     bone_weight: Real[ArrayLike, ""] = 1.0
+    """Pull of each bone sample towards the nearest graph edge. Usual 0.5-2."""
     girdle_weight: Real[ArrayLike, ""] = 0.5
+    """The same for the four shoulder and hip bones, which in a real graph lie beside the torso
+    chain rather than on it. Usual 0-1."""
     end_weight: Real[ArrayLike, ""] = 2.0
+    """Pull of Head, HandL, HandR, FootL, FootR towards their labelled nodes. Usual 1-5."""
     inner_weight: Real[ArrayLike, ""] = 0.3
+    """Pull of Neck and Pelvis towards their labelled nodes: weak, since eq. 6 places them only
+    roughly. Usual 0.1-1."""
     huber_delta: Real[ArrayLike, ""] = 0.05
-    girdle_prior_weight: Real[ArrayLike, ""] = 0.0
-    free_arm_length: Real[ArrayLike, ""] = FREE_ARM_LENGTH
+    """Residual distance (m) beyond which a pull grows linearly, not quadratically, so that a
+    spurious branch or a wrong label cannot drag the skeleton far. Usual 0.02-0.1."""
+    girdle_prior_weight: Real[ArrayLike, ""] = 1.0
+    """Pull of the shoulders (from the neck) and hips (from the pelvis) towards their offsets in
+    the initial pose, an addition beyond the paper. Where the arms hang against the torso the
+    scooped graph has no upper arms, and without it the upper arms, drawn to the nearest edges,
+    fold the shoulders across the chest. It biases the girdle towards the initialisation: 0
+    switches it off, for graphs that do show the upper arms. Usual 0.3-3."""
+    free_arm_length: Real[ArrayLike, ""] = 0.85
+    """With ``branches``, an addition beyond the paper: the upper arm and forearm are drawn to
+    their branch less the trunk (the graph path head -> pelvis), and only where that part is at
+    least this many times the arm's length (upper arm + forearm). A free arm's branch leaves the
+    trunk at the shoulder and is longer than the arm; an arm hanging by the torso merges with it
+    in the hull, and its branch leaves the trunk near the hand, a stub that would fold the arm onto
+    the spine. 0 switches it off: every bone drawn to its whole branch. Usual 0.7-0.9."""
     elbow_hold_weight: Real[ArrayLike, ""] = 0.3
+    """Pull (a multiple of ``bone_weight``) of the elbow of an arm drawn to no edge towards its
+    initial position (where the initialisation hangs it), an addition beyond the paper: without
+    it the elbow's turn about the shoulder-hand axis is a flat direction of the loss and the solve
+    may run out of steps. 0 switches it off. Usual 0.1-1."""
     rtol: Real[ArrayLike, ""] = 3e-2
+    """optimistix's relative termination tolerance on the parameters. On real graphs Gauss-Newton
+    converges only linearly (large residuals remain: arms without graph edges, the girdle prior),
+    and the last steps creep along flat directions that do not bring the joints closer to the
+    truth: a loose tolerance stops there. Usual 1e-6 (tight) to 3e-2."""
     atol: Real[ArrayLike, ""] = 3e-3
+    """optimistix's absolute termination tolerance (m), as ``rtol``. Usual 1e-7 to 3e-3."""
     samples_per_bone: int = eqx.field(static=True, default=3)
+    """Sample points per bone, at ``(k + 0.5) / K`` of its length. Few samples near a bone's ends
+    pull it less towards the torso's edges where the graph has no upper arm. Usual 3-5."""
     candidates_per_bone: int = eqx.field(static=True, default=32)
+    """Graph edges nearest to each bone of the initial pose among which its samples look for
+    their nearest edge (at most ``M``). Usual 16-64."""
     branches: bool = eqx.field(static=True, default=True)
+    """Attract each bone only to its branch of the graph, an addition beyond the paper: the tree
+    path between the labelled nodes it belongs between (arm and shoulder bones: head to hand; leg
+    and hip bones: pelvis to foot; spine and neck: head to pelvis), so that an arm lying against
+    the torso is not pulled onto it. False switches it off: every edge attracts every bone."""
     max_steps: int = eqx.field(static=True, default=50)
+    """Step budget; running out gives ``nonlinear_max_steps_reached``. Usual 20-100."""
     solver: str = eqx.field(static=True, default="levenberg_marquardt")
+    """One of :data:`SOLVERS`."""
     linear_solver: str = eqx.field(static=True, default="cholesky")
+    """``"cholesky"`` (the normal equations, cheapest per step on CPU) or ``"qr"``."""
 
     def __check_init__(self):
         if self.solver not in SOLVERS:
@@ -203,27 +214,6 @@ def result_message(code: int) -> str:
 # Geometry
 
 
-def _graph_segments(graph: PaddedGraph):
-    """Edge end points (M,3), (M,3) and validity (M,): edge i joins node i to its parent; a real
-    node without a parent (the root) is a zero-length segment, so a one-node graph still attracts."""
-    pos = jnp.asarray(graph.positions)
-    parent = jnp.asarray(graph.parent)
-    mask = jnp.asarray(graph.mask)
-    has_parent = parent >= 0
-    b = jnp.where(has_parent[:, None], pos[jnp.clip(parent, 0, None)], pos)
-    return pos, b, mask
-
-
-def _dot3(u, v):
-    """Dot product over a trailing axis of 3, written out: XLA's CPU reduction over a size-3 axis
-    was the most expensive kernel of the solve (tens of microseconds for a few thousand vectors)."""
-    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
-
-
-def _norm3(v):
-    return jnp.sqrt(_dot3(v, v))
-
-
 def _segment_d2(points, a, b):
     """Squared distances (P, E) from points (P,3) to segments (E,3)-(E,3).
 
@@ -231,20 +221,12 @@ def _segment_d2(points, a, b):
     several times slower than for these broadcasts.
     """
     ab = b - a
-    inv = 1.0 / jnp.maximum(_dot3(ab, ab), 1e-12)
+    inv = 1.0 / jnp.maximum(dot3(ab, ab), 1e-12)
     d = [points[:, k][:, None] - a[:, k][None, :] for k in range(3)]
     u = [ab[:, k][None, :] for k in range(3)]
     t = jnp.clip((d[0] * u[0] + d[1] * u[1] + d[2] * u[2]) * inv[None, :], 0.0, 1.0)
     e = [d[k] - t * u[k] for k in range(3)]
     return e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-
-
-def _argmin_last(x):
-    """argmin over the last axis as min + compare + max: XLA's CPU argmin (a variadic reduce) cost
-    more than the distances it reduces. Ties go to the highest index."""
-    hit = x == jnp.min(x, axis=-1, keepdims=True)
-    iota = jnp.arange(x.shape[-1], dtype=jnp.float32)
-    return jnp.max(jnp.where(hit, iota, -1.0), axis=-1).astype(jnp.int32).clip(0)
 
 
 def _candidate_edges(joints, seg_a, allowed, n_candidates: int):
@@ -253,7 +235,7 @@ def _candidate_edges(joints, seg_a, allowed, n_candidates: int):
     ``M`` edges at every residual evaluation costs most of the solve's time. Edge i is ranked by
     the distance of its node i to the bone (edges are ~one node spacing long). ``allowed`` (B, M)."""
     joints, seg_a = jax.lax.stop_gradient((joints, seg_a))
-    d2 = _segment_d2(seg_a, joints[_BONE_PARENT], joints[_BONE_CHILD]).T  # (B, M)
+    d2 = _segment_d2(seg_a, joints[BONE_PARENT], joints[BONE_CHILD]).T  # (B, M)
     neg, idx = jax.lax.top_k(jnp.where(allowed, -d2, -jnp.inf), n_candidates)
     return idx, jnp.isfinite(neg)
 
@@ -276,56 +258,9 @@ def _bone_branches() -> np.ndarray:
 
 
 _BONE_BRANCH = _bone_branches()
-# The upper arms and forearms: with ``FitParams.free_arm_length`` > 0 they are not drawn to the trunk's
-# edges (the graph path head -> pelvis).
-_ARM_BONES = np.array([JOINTS[c][:-1] in ("Elbow", "Hand") for _, c in BONES])
-_BONE_TO = {JOINTS[c]: b for b, (_, c) in enumerate(BONES)}  # bone index by its child joint
-# Each arm bone's arm: its upper arm and forearm (other bones: the left arm's, unused).
-_ARM_OF_BONE = np.array([[_BONE_TO["Elbow" + side], _BONE_TO["Hand" + side]]
-                         for side in (JOINTS[c][-1] if _ARM_BONES[b] else "L" for b, (_, c) in enumerate(BONES))], np.int32)
-_TRUNK = np.array([LABELLED_JOINTS.index("Head"), LABELLED_JOINTS.index("Pelvis")], np.int32)
 # The shoulder and hip joints and the joints they hang from (the girdle prior).
 _GIRDLE_JOINT = np.array([JOINT_INDEX[j] for j in ("ShoulderL", "ShoulderR", "HipL", "HipR")], np.int32)
 _GIRDLE_ANCHOR = np.array([JOINT_INDEX[j] for j in ("Neck", "Neck", "Pelvis", "Pelvis")], np.int32)
-
-
-def _root_paths(parent, mask, nodes):
-    """(len(nodes), M) bool: node i lies on the path from ``nodes[k]`` up to the root (itself
-    included). Pointer doubling on bit sets: after step k every node holds the set of its
-    ancestors less than 2^k levels up, so log2(M) steps cover any tree (not one per level)."""
-    m = parent.shape[0]
-    words = (m + 31) // 32
-    idx = jnp.arange(m, dtype=jnp.uint32)
-    own = jnp.where(jnp.arange(words, dtype=jnp.uint32)[None, :] == (idx // 32)[:, None],
-                    jnp.left_shift(jnp.uint32(1), idx % 32)[:, None], jnp.uint32(0))  # (M, words)
-    up = jnp.where(mask & (parent >= 0), parent, -1)
-
-    def double(_, state):
-        anc, up = state
-        has = up >= 0
-        upc = jnp.clip(up, 0, None)
-        return anc | jnp.where(has[:, None], anc[upc], jnp.uint32(0)), jnp.where(has, up[upc], -1)
-
-    # A loop, not unrolled: fused, XLA re-evaluated the whole chain of gathers per element.
-    anc, _ = jax.lax.fori_loop(0, max(1, int(np.ceil(np.log2(m)))), double, (own, up))
-    rows = anc[nodes][:, idx // 32]  # (len(nodes), M) the word holding each node's bit
-    return (jnp.right_shift(rows, (idx % 32)[None, :]) & 1).astype(bool) & mask[None, :]
-
-
-def _label_paths(graph: PaddedGraph, labels):
-    """(7, M) bool: the nodes on the path from each label's node (the node nearest the label) up
-    to the root."""
-    pos = jnp.asarray(graph.positions)
-    mask = jnp.asarray(graph.mask)
-    d2 = sum((labels[:, k][:, None] - pos[:, k][None, :]) ** 2 for k in range(3))  # (7, M)
-    nodes = _argmin_last(jnp.where(mask[None, :], d2, jnp.inf))
-    return _root_paths(jnp.asarray(graph.parent), mask, nodes)
-
-
-def _edge_lengths(graph: PaddedGraph):
-    """(M,) length of each edge (node i to its parent); 0 for the root and padding."""
-    a, b, valid = _graph_segments(graph)
-    return _norm3(b - a) * valid
 
 
 def _branch_edges(graph: PaddedGraph, labels, label_mask, arms_off_trunk=False):
@@ -335,12 +270,12 @@ def _branch_edges(graph: PaddedGraph, labels, label_mask, arms_off_trunk=False):
     traced or not): the upper arms' and forearms' paths less the trunk's (head to pelvis), where
     that leaves any edge."""
     mask = jnp.asarray(graph.mask)
-    on_path = _label_paths(graph, labels)
+    on_path = label_paths(graph, labels)
     a, b = _BONE_BRANCH[:, 0], _BONE_BRANCH[:, 1]
     path = on_path[a] ^ on_path[b]  # edge (i, parent i) is on the path between the two nodes
-    trunk = on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]
-    off = path & ~trunk[None, :] & label_mask[_TRUNK[0]] & label_mask[_TRUNK[1]]
-    use_off = jnp.asarray(_ARM_BONES) & jnp.any(off, axis=1) & arms_off_trunk
+    trunk = on_path[TRUNK[0]] ^ on_path[TRUNK[1]]
+    off = path & ~trunk[None, :] & label_mask[TRUNK[0]] & label_mask[TRUNK[1]]
+    use_off = jnp.asarray(ARM_BONES) & jnp.any(off, axis=1) & arms_off_trunk
     path = jnp.where(use_off[:, None], off, path)
     known = label_mask[a] & label_mask[b] & jnp.any(path, axis=1)
     return jnp.where(known[:, None], path, mask[None, :])
@@ -357,8 +292,8 @@ def _huber_factor(d2, delta):
 def _chart(joints):
     """Each bone's initial direction ``u`` and two unit vectors ``t, s`` perpendicular to it and to
     each other, all (3, B) coordinates first, from a pose (15, 3)."""
-    v = joints[_BONE_CHILD] - joints[_BONE_PARENT]
-    u = (v / jnp.maximum(_norm3(v), 1e-9)[:, None]).T
+    v = joints[BONE_CHILD] - joints[BONE_PARENT]
+    u = (v / jnp.maximum(norm3(v), 1e-9)[:, None]).T
     # The world axis least aligned with u, made perpendicular to it.
     axis = jnp.argmin(jnp.abs(u), axis=0)
     e = (jnp.arange(3)[:, None] == axis[None, :]).astype(u.dtype)
@@ -373,20 +308,18 @@ def _point_matrix(n_samples: int) -> np.ndarray:
     (B*K rows, bone-major), then the labelled joints (7), then all joints (15)."""
     t = (np.arange(n_samples) + 0.5) / n_samples
     eye = np.eye(N_BONES, dtype=np.float32)
-    samples = (_ANCESTORS[_BONE_PARENT][:, None, :] + t[None, :, None] * eye[:, None, :])
-    return np.concatenate([samples.reshape(-1, N_BONES), _ANCESTORS[_LABEL_JOINT], _ANCESTORS]).astype(np.float32)
+    samples = (_ANCESTORS[BONE_PARENT][:, None, :] + t[None, :, None] * eye[:, None, :])
+    return np.concatenate([samples.reshape(-1, N_BONES), _ANCESTORS[LABEL_JOINT], _ANCESTORS]).astype(np.float32)
 
 
 def _points(y, lengths, chart, n_samples: int):
     """(3, B*K + 7 + 15) points of the pose ``y`` = [pelvis (3), a (B), c (B)] in the bones' charts
     (see :func:`_chart`, :func:`_point_matrix`), coordinates first. Everything in the solve is laid
-    out coordinates-first: XLA's CPU kernels for a trailing axis of 3 were several times slower and
-    dominated the solve."""
+    out coordinates-first: XLA's CPU kernels for a trailing axis of 3 are several times slower."""
     u, t, s = chart
     pelvis, a, c = y[:3], y[3:3 + N_BONES], y[3 + N_BONES:]
     # The exponential map: turn u by |w| towards w = a t + c s. Uniform up to half a turn, where
-    # normalize(u + w) flattens out near a quarter turn (on 134 real frames 9 instead of 4 fits
-    # needed more than 20 steps).
+    # normalize(u + w) flattens out near a quarter turn and slows the solve.
     # The series below 1e-8 rad^2 keeps the derivatives finite at w = 0, the starting point.
     w = a[None, :] * t + c[None, :] * s
     angle2 = a * a + c * c
@@ -429,7 +362,7 @@ def _bone_residual_plain(samples, cand_a, cand_ab, cand_inv, cand_valid, bone_w,
     t = jnp.clip((d[0] * ab[0] + d[1] * ab[1] + d[2] * ab[2]) * cand_inv[:, None, :], 0.0, 1.0)
     e = d - t[None] * ab
     d2 = jnp.where(cand_valid[:, None, :], e[0] * e[0] + e[1] * e[1] + e[2] * e[2], jnp.inf)
-    idx = _argmin_last(d2)  # (B, K)
+    idx = argmin_last(d2)  # (B, K)
 
     def pick(x):  # (..., B, C) -> (..., B, K)
         return jnp.take_along_axis(x, jnp.broadcast_to(idx, x.shape[:-1] + idx.shape[-1:]), axis=-1)
@@ -491,31 +424,30 @@ def _residual_parts(y, args: _Args, n_samples: int):
     label_res = label_vec * (g * args.label_w)[None]
     joints = pts[:, n_bone + N_LABELS:].T
     girdle_res = args.girdle_weight * (joints[_GIRDLE_JOINT] - joints[_GIRDLE_ANCHOR] - args.girdle_offsets)
-    elbow_res = args.elbow_w[:, None] * (joints[_ELBOWS] - args.elbow_hold)
+    elbow_res = args.elbow_w[:, None] * (joints[ELBOWS] - args.elbow_hold)
     return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1), elbow_res.reshape(-1))
 
 
 def _make_solver(params: FitParams):
     # Tolerances may be traced values: optimistix only does arithmetic with them.
-    # The normal equations (31 x 31, Cholesky) instead of QR of the stacked Jacobian: on CPU each
-    # step costs a third (measured); Levenberg-Marquardt's damping keeps them positive definite.
+    # The normal equations (31 x 31, Cholesky) rather than QR of the stacked Jacobian: cheaper per
+    # step on CPU; Levenberg-Marquardt's damping keeps them positive definite.
     linear = lx.Normal(lx.Cholesky()) if params.linear_solver == "cholesky" else lx.QR()
     cls = {"levenberg_marquardt": optx.LevenbergMarquardt, "gauss_newton": optx.GaussNewton,
            "dogleg": optx.Dogleg}[params.solver]
     return cls(rtol=params.rtol, atol=params.atol * _RESIDUAL_SCALE, linear_solver=linear)
 
 
-# Residuals are measured in decimetres inside the solve. Levenberg-Marquardt starts with damping 1
-# relative to J^T J; in metres the bone residuals (and J) are small enough that the first steps are
-# heavily over-damped: decimetres took 7 instead of 10 steps (median, synthetic poses), and larger
-# factors began to overshoot into wrong minima.
+# Residuals are in decimetres inside the solve. Levenberg-Marquardt starts with damping 1 relative
+# to J^T J; in metres the bone residuals (and J) are small enough that the first steps are heavily
+# over-damped, while larger factors overshoot into wrong minima.
 _RESIDUAL_SCALE = 10.0
 
 
 def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, params: FitParams):
     """The solve's arguments (weights, each bone's candidate edges) and its starting point."""
     dtype = jnp.float32
-    seg_a, seg_b, valid = _graph_segments(graph)
+    seg_a, seg_b, valid = graph_segments(graph)
     seg_a = seg_a.astype(dtype)
     seg_b = seg_b.astype(dtype)
     lengths = jnp.asarray(lengths, dtype)
@@ -532,13 +464,13 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
         allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask, params.free_arm_length > 0)
         # An arm whose path off the trunk is shorter than ``free_arm_length`` arm lengths lies along
         # the torso: only the labels, the bone lengths and the girdle prior place it.
-        arm_len = lengths[_ARM_OF_BONE[:, 0]] + lengths[_ARM_OF_BONE[:, 1]]
-        free = (allowed.astype(dtype) @ _edge_lengths(graph).astype(dtype)) >= params.free_arm_length * arm_len
-        bone_w = jnp.where(jnp.asarray(_ARM_BONES) & ~free, 0.0, bone_w).astype(dtype)
+        arm_len = lengths[ARM_OF_BONE[:, 0]] + lengths[ARM_OF_BONE[:, 1]]
+        free = (allowed.astype(dtype) @ edge_lengths(graph).astype(dtype)) >= params.free_arm_length * arm_len
+        bone_w = jnp.where(jnp.asarray(ARM_BONES) & ~free, 0.0, bone_w).astype(dtype)
     else:
         allowed = jnp.broadcast_to(valid[None, :], (N_BONES, seg_a.shape[0]))
         free = jnp.ones(N_BONES, bool)
-    elbow_w = jnp.where(free[_ELBOW_BONES], 0.0,
+    elbow_w = jnp.where(free[ELBOW_BONES], 0.0,
                         params.elbow_hold_weight * params.bone_weight * _RESIDUAL_SCALE * jnp.any(valid)).astype(dtype)
     cand, cand_valid = _candidate_edges(init_joints, seg_a, allowed, n_cand)
     cand_a = seg_a.T[:, cand]  # (3, B, C)
@@ -549,8 +481,8 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
                  jax.lax.stop_gradient(_chart(init_joints)),
                  jax.lax.stop_gradient(init_joints[_GIRDLE_JOINT] - init_joints[_GIRDLE_ANCHOR]),
                  jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype),
-                 jax.lax.stop_gradient(init_joints[_ELBOWS]), elbow_w)
-    y0 = jnp.concatenate([init_joints[_PELVIS], jnp.zeros(2 * N_BONES, dtype)])
+                 jax.lax.stop_gradient(init_joints[ELBOWS]), elbow_w)
+    y0 = jnp.concatenate([init_joints[PELVIS], jnp.zeros(2 * N_BONES, dtype)])
     return args, y0
 
 
@@ -560,7 +492,7 @@ def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, par
 
     def residuals(y, a):
         # One flat vector, not a tuple of four: optimistix maps every operation over the residual's
-        # leaves, and each leaf is a separate XLA kernel on CPU (one leaf measured ~10% faster).
+        # leaves, and each leaf is a separate XLA kernel on CPU.
         return jnp.concatenate(_residual_parts(y, a, k)[2])
 
     sol = optx.least_squares(
@@ -587,392 +519,6 @@ labelled (7,3), label_mask (7,) bool, params) -> FitResult``. Use inside your ow
 _fit_batch_jit = jax.jit(jax.vmap(_fit_one, in_axes=(0, None, 0, 0, 0, None)))
 
 
-# --------------------------------------------------------------------------------------------
-# Initialisation from the seven labelled nodes
-
-
-def _unit(v, fallback):
-    n = jnp.linalg.norm(v)
-    ok = n > 1e-6
-    return jnp.where(ok, v / jnp.where(ok, n, 1.0), fallback)
-
-
-def _orthogonal_unit(v, axis, fallback):
-    return _unit(v - jnp.dot(v, axis) * axis, fallback)
-
-
-def _any_perpendicular(n):
-    # The world axis least aligned with n, made orthogonal to it.
-    e = jnp.eye(3, dtype=n.dtype)[jnp.argmin(jnp.abs(n))]
-    return _orthogonal_unit(e, n, e)
-
-
-_LIMBS = tuple(
-    tuple(JOINT_INDEX[j] for j in chain)
-    for chain in (("ShoulderL", "ElbowL", "HandL"), ("ShoulderR", "ElbowR", "HandR"),
-                  ("HipL", "KneeL", "FootL"), ("HipR", "KneeR", "FootR"))
-)
-_BONE_OF_CHILD = {c: b for b, (_, c) in enumerate(BONES)}
-_LABEL_OF_JOINT = {j: i for i, j in enumerate(_LABEL_JOINT.tolist())}
-# Bones of each limb and of the torso (for the per-limb costs of the initialisation's search).
-# The initialisation takes an arm's bend from the graph only where its branch off the trunk is at
-# least this many times the arm's length; else the elbow hangs. Every 20th Table 1 frame, after
-# the fit: all joints within 100 mm 38.3 % -> 47.4 % at 0.85, 50.4 % at 0.7, 48.8 % at 0.6,
-# 45.1 % at 0.5 (frames between: 38.4 % -> 46.4 % at 0.85, 49.5 % at 0.7).
-_BEND_ARM_LENGTH = 0.7
-# Such an arm's elbow is the one, of _N_HANG_BENDS bends, of least height plus its depth's
-# distance from _ELBOW_DEPTH in the hull, where the hull is the union of the graph's scoop balls
-# (node position, scoop radius) and depth is how far inside a ball a point lies. Why: the lowest
-# bend of an arm hanging against the torso lies inside the torso (measured on every 20th Table 1
-# frame: such elbows 9.0 cm deep, median, the mocap elbows 4.9 cm), 4.6 cm inwards of the mocap
-# elbow; the elbow joint is one arm's thickness inside the body's outline. All joints within
-# 100 mm 50.4 -> 58.2 % (frames between, not used to choose: 50.1 -> 57.1 %), elbows 65 / 58 ->
-# 57 / 52 mm; 36 bends by height alone: 52.1 % (50.7 %). Depths 0.04-0.06 m and weights 0.5-2
-# of the depth term all gave 57.6-58.5 %.
-_ELBOW_DEPTH = 0.05
-_ELBOW_DEPTH_WEIGHT = 1.0
-_N_HANG_BENDS = 36
-_ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
-_ELBOW_BONES = np.array([_BONE_TO["ElbowL"], _BONE_TO["ElbowR"]])
-_HAND_LABELS = np.array([LABELLED_JOINTS.index("HandL"), LABELLED_JOINTS.index("HandR")])
-_SHOULDER_BONES = np.array([_BONE_TO["ShoulderL"], _BONE_TO["ShoulderR"]])
-_LIMB_BONES = tuple((_BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]) for _, mid, end in _LIMBS)
-_TORSO_BONES = tuple(b for b in range(N_BONES) if not any(b in lb for lb in _LIMB_BONES))
-# The search: 12 bends per limb; with neither the legs' left axis nor all four limb labels, first
-# the torso's turn about its up axis (8 turns, each with the best of 4 bends per limb), then the
-# fine bends for that turn and for its half-turn flip.
-_N_YAW = 8
-_N_COARSE_BENDS = 4
-_N_BENDS = 12
-_LIMB_END_LABELS = np.array([LABELLED_JOINTS.index(j) for j in ("HandL", "HandR", "FootL", "FootR")])
-_INIT_SAMPLES = 3  # per bone
-# Squared distance (m^2) beyond which a sample stops counting: one far-off limb (a bend not yet
-# right, a label on a spurious branch) must not outvote the rest.
-_INIT_COST_CAP = 0.05**2
-
-
-def _nearest_node_d2(points, nodes):
-    """Squared distance (P,) from each point (P,3) to the nearest node (M,3) (padding rows moved far
-    away by the caller). Written coordinate by coordinate on the (P, M) plane, which XLA fuses into
-    one loop; the |p|^2 + |n|^2 - 2 p.n form needs a matrix product over an axis of 3, a library
-    call on XLA CPU."""
-    d2 = sum((points[:, k][:, None] - nodes[:, k][None, :]) ** 2 for k in range(3))
-    return jnp.min(d2, axis=1)
-
-
-def _init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None, shoulder_axis=None):
-    dtype = jnp.float32
-    rest = jnp.asarray(rest, dtype)
-    lengths = jnp.asarray(lengths, dtype)
-    mask = jnp.asarray(label_mask, bool)
-    lab = jnp.where(mask[:, None], jnp.asarray(labelled, dtype), 0.0)
-
-    def label(name):
-        i = LABELLED_JOINTS.index(name)
-        return lab[i], mask[i]
-
-    head, has_head = label("Head")
-    neck_l, has_neck = label("Neck")
-    pelvis_l, has_pelvis = label("Pelvis")
-    # Missing torso labels: place the rest pose by whatever torso label there is.
-    rest_rel = rest - rest[_PELVIS][None, :]
-    anchor = jnp.where(has_pelvis, pelvis_l,
-                       jnp.where(has_neck, neck_l - rest_rel[JOINT_INDEX["Neck"]],
-                                 jnp.where(has_head, head - rest_rel[JOINT_INDEX["Head"]],
-                                           rest[_PELVIS])))
-    neck_target = jnp.where(has_neck, neck_l, anchor + rest_rel[JOINT_INDEX["Neck"]])
-
-    # Body frames of the rest pose and of the subject: up (pelvis -> neck), lateral (right -> left).
-    def side(p):
-        return (p[JOINT_INDEX["ShoulderL"]] - p[JOINT_INDEX["ShoulderR"]]
-                + p[JOINT_INDEX["HipL"]] - p[JOINT_INDEX["HipR"]])
-
-    up_r = _unit(rest_rel[JOINT_INDEX["Neck"]], jnp.array([0.0, 0.0, 1.0], dtype))
-    lat_r = _orthogonal_unit(side(rest), up_r, _any_perpendicular(up_r))
-    fwd_r = jnp.cross(up_r, lat_r)
-    up = _unit(neck_target - anchor, up_r)
-    lr = jnp.zeros(3, dtype)
-    for left, right, w in (("FootL", "FootR", 2.0), ("HandL", "HandR", 1.0)):
-        (pl, hl), (pr, hr) = label(left), label(right)
-        lr = lr + jnp.where(hl & hr, w, 0.0) * (pl - pr)
-    lat0 = _orthogonal_unit(lr, up, _orthogonal_unit(lat_r, up, _any_perpendicular(up)))
-    # The legs' hinges (match's left/right rule) give the body's left whatever the stride; the hands'
-    # and feet's differences lean towards the walking direction by the stride.
-    hinged = jnp.zeros((), bool)
-    if left_axis is not None:
-        left_axis = jnp.asarray(left_axis, dtype)
-        hinged = jnp.linalg.norm(left_axis) > 0.5
-        lat0 = jnp.where(hinged, _orthogonal_unit(left_axis, up, lat0), lat0)
-    # The shoulders' own left-right axis (the chest's, :func:`jaxskel.pipeline.chest_axis`): the
-    # upper body turns against the hips (a boxer's guard, a throw), and the legs' hinges turn with
-    # the feet's stance. Its sign comes from the torso's.
-    has_shoulder_axis = jnp.zeros((), bool)
-    if shoulder_axis is not None:
-        shoulder_axis = jnp.asarray(shoulder_axis, dtype)
-        has_shoulder_axis = jnp.linalg.norm(shoulder_axis) > 0.5
-
-    def frame_rotation(lat):  # the rest pose's (up, lateral, forward) frame to the subject's
-        return jnp.stack([up, lat, jnp.cross(up, lat)], axis=1) @ jnp.stack([up_r, lat_r, fwd_r], axis=0)
-
-    def pose_for(lat, bends):
-        """Joints for a torso facing ``lat`` (left) and each limb's bend turned by ``bends`` (4,) rad
-        about its root-to-end axis from the template's bend."""
-        fwd = jnp.cross(up, lat)
-        rest_bones = rest[_BONE_CHILD] - rest[_BONE_PARENT]
-        rest_dir = rest_bones @ frame_rotation(lat).T  # rest directions, turned
-        lat_s = _orthogonal_unit(jnp.where(has_shoulder_axis, shoulder_axis, lat), up, lat)
-        lat_s = jnp.where(jnp.dot(lat_s, lat) < 0, -lat_s, lat_s)
-        rest_dir = rest_dir.at[_SHOULDER_BONES].set(rest_bones[_SHOULDER_BONES] @ frame_rotation(lat_s).T)
-        rest_dir = rest_dir / jnp.maximum(jnp.linalg.norm(rest_dir, axis=-1, keepdims=True), 1e-9)
-        joints = [None] * N_JOINTS
-        joints[_PELVIS] = anchor
-
-        def place(child, direction):
-            b = _BONE_OF_CHILD[child]
-            joints[child] = joints[BONES[b][0]] + lengths[b] * _unit(direction, rest_dir[b])
-
-        place(JOINT_INDEX["Neck"], neck_target - anchor)
-        place(JOINT_INDEX["Head"], jnp.where(has_head, head - joints[JOINT_INDEX["Neck"]],
-                                             rest_dir[_BONE_OF_CHILD[JOINT_INDEX["Head"]]]))
-        for root, _, _ in _LIMBS:
-            place(root, rest_dir[_BONE_OF_CHILD[root]])
-        # Two-bone inverse kinematics towards the labelled end node (the rest pose's end when it
-        # is unknown); the elbow/knee lies on a circle about the root-to-end axis.
-        for i, (root, mid, end) in enumerate(_LIMBS):
-            b1, b2 = _BONE_OF_CHILD[mid], _BONE_OF_CHILD[end]
-            l1, l2 = lengths[b1], lengths[b2]
-            s = joints[root]
-            target, has_target = lab[_LABEL_OF_JOINT[end]], mask[_LABEL_OF_JOINT[end]]
-            target = jnp.where(has_target, target, s + l1 * rest_dir[b1] + l2 * rest_dir[b2])
-            n = _unit(target - s, rest_dir[b1])
-            d = jnp.clip(jnp.linalg.norm(target - s), jnp.abs(l1 - l2) + 1e-4, l1 + l2 - 1e-4)
-            a = (l1 * l1 - l2 * l2 + d * d) / (2.0 * d)
-            h = jnp.sqrt(jnp.maximum(l1 * l1 - a * a, 0.0))
-            default_bend = fwd if JOINTS[mid].startswith("Knee") else -fwd
-            bend = _orthogonal_unit(rest_dir[b1], n, _orthogonal_unit(default_bend, n, _any_perpendicular(n)))
-            bend = _rotate_about(bend, n, bends[i])
-            joints[mid] = s + a * n + h * bend
-            place(end, target - joints[mid])
-        return jnp.stack(joints)
-
-    if graph is None:
-        return pose_for(lat0, jnp.zeros(len(_LIMBS), dtype))
-
-    # With a graph: score candidate poses by how close their bones lie to the graph's nodes.
-    valid = jnp.asarray(graph.mask)
-    have_graph = jnp.any(valid)
-    # Centred (fewer float32 digits lost); padding rows 1 km away instead of a mask on every distance.
-    nodes = jnp.where(valid[:, None], jnp.asarray(graph.positions, dtype) - anchor[None, :], 1e3)
-    t = (jnp.arange(_INIT_SAMPLES, dtype=dtype) + 0.5) / _INIT_SAMPLES
-
-    # The arms' bones are scored against the nodes off the trunk (the path between the Head and
-    # Pelvis labels), as the fit draws them (FitParams.free_arm_length): an arm hanging against the
-    # torso otherwise picks the bend that lays it on the spine. Every 20th Table 1 frame, after
-    # the fit: elbows 83 / 68 -> 81 / 66 mm, all joints within 100 mm 37.2 -> 38.3 % (frames
-    # between: 37.6 -> 38.4 %).
-    on_path = _label_paths(graph, lab)
-    trunk = (on_path[_TRUNK[0]] ^ on_path[_TRUNK[1]]) & mask[_TRUNK[0]] & mask[_TRUNK[1]]
-    arm_nodes = jnp.where(trunk[:, None], 1e3, nodes)
-
-    def bone_costs(joints, bones=np.arange(N_BONES)):  # capped squared distances of each bone's samples
-        p, c = joints[_BONE_PARENT[bones]] - anchor[None, :], joints[_BONE_CHILD[bones]] - anchor[None, :]
-        pts = (p[:, None, :] + t[None, :, None] * (c - p)[:, None, :]).reshape(-1, 3)
-        arm = np.repeat(_ARM_BONES[bones], _INIT_SAMPLES)
-        d2 = jnp.concatenate([_nearest_node_d2(pts[~arm], nodes), _nearest_node_d2(pts[arm], arm_nodes)])
-        order = np.argsort(np.concatenate([np.flatnonzero(~arm), np.flatnonzero(arm)]))
-        return jnp.minimum(d2[order], _INIT_COST_CAP).reshape(len(bones), _INIT_SAMPLES).sum(axis=1)
-
-    def limb_and_torso_costs(lat, bend):
-        bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)))
-        limbs = jnp.stack([bc[b1] + bc[b2] for b1, b2 in _LIMB_BONES])
-        return limbs, sum(bc[b] for b in _TORSO_BONES)
-
-    limb_bones = np.array([b for pair in _LIMB_BONES for b in pair])
-
-    def limb_costs(lat, bend):  # (4,): the limbs' bones only
-        bc = bone_costs(pose_for(lat, jnp.full(len(_LIMBS), bend)), limb_bones)
-        return bc[0::2] + bc[1::2]
-
-    radius = jnp.where(valid, jnp.asarray(graph.radius, dtype), -1e3)
-
-    def hanging_costs(lat, bend):  # (2,): each elbow's height plus its depth's distance from _ELBOW_DEPTH
-        elbows = pose_for(lat, jnp.full(len(_LIMBS), bend))[_ELBOWS] - anchor[None, :]
-        dist = jnp.sqrt(sum((elbows[:, k][:, None] - nodes[:, k][None, :]) ** 2 for k in range(3)))  # (2, M)
-        depth = jnp.max(radius[None, :] - dist, axis=1)
-        return elbows[:, 2] + _ELBOW_DEPTH_WEIGHT * jnp.abs(depth - _ELBOW_DEPTH)
-
-    fine = jnp.arange(_N_BENDS, dtype=dtype) * (2 * np.pi / _N_BENDS)
-    hang_bends = jnp.arange(_N_HANG_BENDS, dtype=dtype) * (2 * np.pi / _N_HANG_BENDS)
-
-    # An arm whose branch off the trunk is shorter than _BEND_ARM_LENGTH arm lengths lies along
-    # the torso, and its branch says nothing of the bend: its elbow hangs at the side of the hull
-    # (_ELBOW_DEPTH).
-    # (The fit draws an arm to its branch only from FitParams.free_arm_length, 0.85, up.)
-    arm_paths = (on_path[_TRUNK[0]][None, :] ^ on_path[_HAND_LABELS]) & ~trunk[None, :]  # (2, M)
-    arm_lengths = lengths[_ARM_OF_BONE[_ELBOW_BONES, 0]] + lengths[_ARM_OF_BONE[_ELBOW_BONES, 1]]
-    known = mask[_TRUNK[0]] & mask[_TRUNK[1]] & mask[_HAND_LABELS]
-    bend_from_graph = ~known | (arm_paths.astype(dtype) @ _edge_lengths(graph).astype(dtype) >= _BEND_ARM_LENGTH * arm_lengths)
-
-    def labels_axis():
-        """The torso keeps the labels' left-right axis; the graph picks each limb's bend only (an
-        arm along the torso hangs its elbow)."""
-        bends = fine[jnp.argmin(jax.vmap(lambda bd: limb_costs(lat0, bd))(fine), axis=0)]
-        hanging = hang_bends[jnp.argmin(jax.vmap(lambda bd: hanging_costs(lat0, bd))(hang_bends), axis=0)]
-        return lat0, bends.at[:2].set(jnp.where(bend_from_graph, bends[:2], hanging))
-
-    def searched_axis():
-        """Turns of the torso about the up axis, each with the best of a few bends per limb, then
-        the best turn against its half-turn flip with the fine bends (shoulders and hips look the
-        same turned half round: only the limbs tell them apart)."""
-        turns = jnp.arange(_N_YAW, dtype=dtype) * (2 * np.pi / _N_YAW)
-        lats = jax.vmap(lambda ang: _rotate_about(lat0, up, ang))(turns)
-        coarse = jnp.arange(_N_COARSE_BENDS, dtype=dtype) * (2 * np.pi / _N_COARSE_BENDS)
-        limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(coarse))(lats)
-        best = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
-        pair = jnp.stack([lats[best], -lats[best]])
-        limbs, torso = jax.vmap(lambda lat: jax.vmap(lambda bd: limb_and_torso_costs(lat, bd))(fine))(pair)
-        pick = jnp.argmin(torso[:, 0] + jnp.min(limbs, axis=1).sum(axis=1))
-        return pair[pick], fine[jnp.argmin(limbs[pick], axis=0)]
-
-    # With the legs' left axis, or with both hands and both feet labelled, that axis is kept: a
-    # search for the turn whose bones lie closest to the graph picks wrong turns on scooped hulls,
-    # where arms hanging by the torso lie near its nodes whichever side they start from (on every
-    # 70th frame of the Table 1 sequences, initial shoulders were 13 cm from ground truth with the
-    # search, 8 cm with the hands' and feet's axis, 5.5 cm with the legs' axis). With neither, the
-    # axis rests on one pair of labels (crossed legs turn it), and the search decides.
-    sided = jnp.all(mask[_LIMB_END_LABELS]) | hinged
-    lat, bends = jax.lax.cond(sided, labels_axis, searched_axis)
-    lat = jnp.where(have_graph, lat, lat0)
-    bends = jnp.where(have_graph, bends, 0.0)
-    return pose_for(lat, bends)
-
-
-def _rotate_about(v, axis, angle):
-    """Rodrigues' rotation of v about the unit axis."""
-    return (v * jnp.cos(angle) + jnp.cross(axis, v) * jnp.sin(angle)
-            + axis * jnp.dot(axis, v) * (1.0 - jnp.cos(angle)))
-
-
-@jax.jit
-def _init_jit(labelled, label_mask, rest, lengths, left_axis, shoulder_axis):
-    return _init_one(labelled, label_mask, rest, lengths, None, left_axis, shoulder_axis)
-
-
-@jax.jit
-def _init_graph_jit(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis):
-    return _init_one(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis)
-
-
-# --------------------------------------------------------------------------------------------
-# Public entry points
-
-
-@functools.lru_cache(maxsize=32)
-def _template_lengths(template: Template) -> Array:
-    # Templates are immutable and hashed by identity: convert each once, not on every frame.
-    return jnp.asarray(template.bone_lengths, jnp.float32)
-
-
-@functools.lru_cache(maxsize=32)
-def _template_rest(template: Template) -> Array:
-    return jnp.asarray(template.rest_positions, jnp.float32)
-
-
-def _bone_lengths_of(template, name="template") -> Array:
-    if isinstance(template, Template):
-        return _template_lengths(template)
-    shape = getattr(template, "shape", None)
-    lengths = template if shape is not None else np.asarray(template, np.float32)
-    if lengths.shape != (N_BONES,):
-        raise InputError(f"{name}: expected a Template or {N_BONES} bone lengths, got {describe_array(template)}")
-    return lengths
-
-
-def _check(x, shape, name, lead: int = 0, dtype=None):
-    arr = x if hasattr(x, "shape") and hasattr(x, "dtype") else np.asarray(x)
-    want_bool = dtype is bool
-    if arr.ndim != lead + len(shape) or tuple(arr.shape[lead:]) != shape or (arr.dtype == bool) != want_bool:
-        dims = ",".join(["F"] * lead + [str(n) for n in shape])
-        raise InputError(f"{name}: expected {'bool' if want_bool else 'float'}[{dims}], got {describe_array(x)}")
-    return arr
-
-
-_ALL_LABELS: list = []  # lazily created constant mask (creating jax arrays at import is avoided)
-
-
-def _mask_or_default(label_mask, lead: tuple = ()):
-    if label_mask is not None:
-        return _check(label_mask, (N_LABELS,), "label_mask", len(lead), bool)
-    if lead:
-        return jnp.ones(lead + (N_LABELS,), bool)
-    if not _ALL_LABELS:
-        _ALL_LABELS.append(jnp.ones(N_LABELS, bool))
-    return _ALL_LABELS[0]
-
-
-def _check_graph(graph, lead: int = 0, name: str = "graph"):
-    if not isinstance(graph, PaddedGraph):
-        raise InputError(f"{name}: expected a PaddedGraph, got {type(graph).__name__}")
-    pos = graph.positions
-    if getattr(pos, "ndim", None) != lead + 2 or pos.shape[-1] != 3:
-        raise InputError(f"{name}.positions: expected float[{'F,' * lead}M,3], got {describe_array(pos)}")
-    for field in ("parent", "mask", "radius"):
-        arr = getattr(graph, field)
-        if tuple(getattr(arr, "shape", ())) != tuple(pos.shape[:-1]):
-            raise InputError(f"{name}.{field}: expected shape {tuple(pos.shape[:-1])}, got {describe_array(arr)}")
-
-
-def _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis=None):
-    """The initialisation's checked inputs: labelled (7, 3), mask (7,), the template's rest pose,
-    the left axis (zeros when not given: the torso then follows the labels) and the shoulders' axis
-    (zeros when not given: the shoulders turn with the torso)."""
-    labelled = _check(labelled, (N_LABELS, 3), "labelled")
-    mask = _mask_or_default(label_mask)
-    if not isinstance(template, Template):
-        raise InputError(f"template: expected a Template, got {type(template).__name__}")
-    left = np.zeros(3, np.float32) if left_axis is None else _check(left_axis, (3,), "left_axis")
-    shoulders = np.zeros(3, np.float32) if shoulder_axis is None else _check(shoulder_axis, (3,), "shoulder_axis")
-    return labelled, mask, _template_rest(template), left, shoulders
-
-
-def init_joints_from_labels(
-    labelled: Float[ArrayLike, "7 3"],
-    template: Template,
-    graph: PaddedGraph | None = None,
-    label_mask: Bool[ArrayLike, "7"] | None = None,
-    *,
-    bone_lengths: Float[ArrayLike, "B"] | None = None,
-    left_axis: Float[ArrayLike, "3"] | None = None,
-    shoulder_axis: Float[ArrayLike, "3"] | None = None,
-) -> Float[Array, "J 3"]:
-    """Initial joints (15, 3) m from the seven labelled nodes (paper §3.3).
-
-    ``labelled`` holds the positions (m) of the nodes labelled as
-    :data:`~jaxskel.skeleton.LABELLED_JOINTS` (Head, HandL, HandR, FootL, FootR, Neck, Pelvis);
-    ``label_mask`` (default: all known) marks which are known. The pelvis goes on its node and the
-    torso is turned so that pelvis -> neck points at the neck node, with the left-right axis
-    following the feet and hands labels; the head points at its node; shoulders and hips take the
-    template's rest offsets, turned with the torso. Elbows and knees come from two-bone inverse
-    kinematics towards the hand and foot nodes: bent as in the template, or, when ``graph`` is
-    given, along whichever of 12 bends around the shoulder-hand (hip-foot) axis puts the limb's
-    bones closest to the graph (an arm's: to the nodes off the trunk). An arm whose branch off the
-    trunk is shorter than 0.7 arm lengths lies along the torso, and its elbow hangs at the side of
-    the hull: of 36 bends, the one of least height plus distance of its depth in the union of the
-    graph's scoop balls from 5 cm. Bone lengths are exactly the template's (or ``bone_lengths``).
-    ``left_axis`` (3,), e.g. :attr:`jaxskel.match.Labels.left_axis`: the subject's left from the
-    legs' hinges; when given (non-zero) the torso's left-right axis follows it instead of the
-    hands' and feet's differences, which a walking stride turns. ``shoulder_axis`` (3,), e.g.
-    :func:`jaxskel.pipeline.chest_axis`: the shoulders' left-right axis (either sign; the torso's
-    decides), when given (non-zero); else the shoulders turn with the torso.
-    Jitted; the template's values are traced.
-    """
-    labelled, mask, rest, left, shoulders = _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
-    lengths = _bone_lengths_of(template if bone_lengths is None else bone_lengths, "bone_lengths")
-    if graph is None:
-        return _init_jit(labelled, mask, rest, lengths, left, shoulders)
-    _check_graph(graph)
-    return _init_graph_jit(labelled, mask, rest, lengths, graph, left, shoulders)
-
 
 def fit_skeleton(
     graph: PaddedGraph,
@@ -987,7 +533,8 @@ def fit_skeleton(
     - ``graph``: the frame's :class:`~jaxskel.graph.PaddedGraph` (positions in m).
     - ``template``: the subject's :class:`~jaxskel.skeleton.Template`, or its 14 bone lengths (m,
       :data:`~jaxskel.skeleton.BONES` order) as an array, e.g. to differentiate with respect to them.
-    - ``init_joints`` (15, 3) m: the starting pose, e.g. :func:`init_joints_from_labels`. Only its
+    - ``init_joints`` (15, 3) m: the starting pose, e.g.
+      :func:`jaxskel.fit_init.init_joints_from_labels`. Only its
       bone directions and pelvis are used.
     - ``labelled`` (7, 3) m: the labelled nodes, :data:`~jaxskel.skeleton.LABELLED_JOINTS` order;
       ``label_mask`` (7,) bool which are known (default all).
@@ -998,14 +545,14 @@ def fit_skeleton(
     lengths, the graph's positions and the labels. Compiles once per padded size ``M`` and static
     parameters; see :func:`fit_joints` for use inside your own ``jit``/``vmap``/``grad``.
     """
-    _check_graph(graph)
-    return fit_joints(graph, _bone_lengths_of(template), _check(init_joints, (N_JOINTS, 3), "init_joints"),
-                      _check(labelled, (N_LABELS, 3), "labelled"), _mask_or_default(label_mask), params)
+    check_graph(graph)
+    return fit_joints(graph, bone_lengths_of(template), check_array(init_joints, (N_JOINTS, 3), "init_joints"),
+                      check_array(labelled, (N_LABELS, 3), "labelled"), mask_or_default(label_mask), params)
 
 
 @jax.jit
-def _fit_from_labels_jit(graph, lengths, rest, labelled, label_mask, left_axis, shoulder_axis, params):
-    init = _init_one(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis)
+def _fit_from_labels_jit(graph, lengths, rest, labelled, label_mask, left_axis, shoulder_axis, params, init_params):
+    init = init_one(labelled, label_mask, rest, lengths, graph, left_axis, shoulder_axis, init_params)
     return init, _fit_one(graph, lengths, init, labelled, label_mask, params)
 
 
@@ -1018,13 +565,24 @@ def fit_from_labels(
     *,
     left_axis: Float[ArrayLike, "3"] | None = None,
     shoulder_axis: Float[ArrayLike, "3"] | None = None,
+    init_params: InitParams = InitParams(),
 ) -> tuple[Float[Array, "J 3"], FitResult]:
-    """:func:`init_joints_from_labels` (with the graph) then :func:`fit_skeleton`, as one compiled
-    call: the pipeline's fit stage. Returns the initial joints and the fit. One dispatch instead
-    of two, and the initial pose never leaves the device."""
-    _check_graph(graph)
-    labelled, mask, rest, left, shoulders = _init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
-    return _fit_from_labels_jit(graph, _template_lengths(template), rest, labelled, mask, left, shoulders, params)
+    """:func:`jaxskel.fit_init.init_joints_from_labels` (with the graph) then :func:`fit_skeleton`,
+    as one compiled call: the pipeline's fit stage.
+
+    Arguments are those of the two steps: ``graph``, ``template``, ``labelled``, ``label_mask``
+    (default all known) and ``params`` (:class:`FitParams`) as for :func:`fit_skeleton`;
+    ``left_axis``, ``shoulder_axis`` and ``init_params`` (:class:`~jaxskel.fit_init.InitParams`) as
+    for the initialisation. Returns the initial joints (15, 3) and the :class:`FitResult`. One
+    dispatch instead of two, and the initial pose never leaves the device; the float fields of
+    both parameter sets are traced, their static fields compiled in.
+    """
+    check_graph(graph)
+    labelled, mask, rest, left, shoulders = init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
+    if not isinstance(init_params, InitParams):
+        raise InputError(f"init_params: expected an InitParams, got {type(init_params).__name__}")
+    return _fit_from_labels_jit(graph, template_lengths(template), rest, labelled, mask, left, shoulders, params,
+                                init_params)
 
 
 def _fit_mapped(graphs, lengths, init_joints, labelled, label_mask, params):
@@ -1054,21 +612,20 @@ def fit_batch(
     same ``M``); one template for all frames; each frame keeps its own result code and step count.
     ``vectorize=False`` (default) loops over the frames inside the compiled program
     (``lax.map``: per frame about as fast as one :func:`fit_skeleton` call each);
-    ``vectorize=True`` uses ``vmap``, which on the project's 2-core CPU measured 2-10 times slower
-    per frame (every frame runs as many steps as the slowest needs, both branches of the solver's
-    accept/reject run, and the batched linear algebra is multi-threaded on a shared machine), but
-    may pay off on an accelerator.
+    ``vectorize=True`` uses ``vmap``, slower per frame on CPU (every frame runs as many steps as
+    the slowest needs, both branches of the solver's accept/reject run), but it may pay off on an
+    accelerator.
     """
-    _check_graph(graphs, lead=1, name="graphs")
-    init_joints = _check(init_joints, (N_JOINTS, 3), "init_joints", 1)
-    labelled = _check(labelled, (N_LABELS, 3), "labelled", 1)
+    check_graph(graphs, lead=1, name="graphs")
+    init_joints = check_array(init_joints, (N_JOINTS, 3), "init_joints", 1)
+    labelled = check_array(labelled, (N_LABELS, 3), "labelled", 1)
     n = graphs.positions.shape[0]
     if init_joints.shape[0] != n or labelled.shape[0] != n:
         raise InputError(f"fit_batch: frame counts differ: graphs {n}, init_joints {init_joints.shape[0]}, "
                          f"labelled {labelled.shape[0]}")
-    mask = _mask_or_default(label_mask, (n,))
+    mask = mask_or_default(label_mask, (n,))
     run = _fit_batch_jit if vectorize else _fit_map_jit
-    return run(graphs, _bone_lengths_of(template), init_joints, labelled, mask, params)
+    return run(graphs, bone_lengths_of(template), init_joints, labelled, mask, params)
 
 
 class SyntheticGraph(NamedTuple):
@@ -1138,4 +695,4 @@ def sample_graph_from_joints(
     mask[:count] = True
     graph = PaddedGraph(positions=jnp.asarray(pos), parent=jnp.asarray(parent), mask=jnp.asarray(mask),
                         radius=jnp.asarray(np.where(mask, 0.05, 0.0).astype(np.float32)))
-    return SyntheticGraph(graph, np.array([node_of_joint[j] for j in _LABEL_JOINT.tolist()], np.int32))
+    return SyntheticGraph(graph, np.array([node_of_joint[j] for j in LABEL_JOINT.tolist()], np.int32))

@@ -34,7 +34,7 @@ import jax
 import numpy as np
 from jaxtyping import Float
 
-from jaxskel import carve, fit, match, scoop
+from jaxskel import carve, fit, fit_init, match, scoop
 from jaxskel.camera import Rig
 from jaxskel.config import build
 from jaxskel.errors import InputError
@@ -453,7 +453,7 @@ def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template, sh
     missing), the label mask (7,) and the initial joints (15, 3) from the labels (and
     ``shoulder_axis``, :func:`labels_chest_axis`, when given)."""
     labelled, mask = _labelled(padded, labels)
-    init = fit.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
+    init = fit_init.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
                                        left_axis=labels.left_axis.astype(np.float32), shoulder_axis=shoulder_axis)
     return labelled, mask, init
 

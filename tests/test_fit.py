@@ -14,7 +14,7 @@ import optimistix as optx
 import pytest
 from jaxtyping import TypeCheckError
 
-from jaxskel import fit, skeleton
+from jaxskel import fit, fit_common, fit_init, skeleton
 from jaxskel.calib import rodrigues
 from jaxskel.errors import InputError
 from jaxskel.graph import PaddedGraph, SkeletalGraph
@@ -38,7 +38,10 @@ FD_RTOL = 1e-2
 # and the bones stay clear of the graph's corners, where the nearest edge switches and the fitted
 # pose is not differentiable (with 5 % the finite differences change with the step).
 WRONG_SCALE = 0.98
-TIGHT = fit.FitParams(rtol=1e-6, atol=1e-7)
+# The paper's fit, without the girdle prior (FitParams.girdle_prior_weight, default 1): the
+# synthetic graphs show the whole skeleton, and the known answers are the graphs' poses.
+PLAIN = fit.FitParams(girdle_prior_weight=0.0)
+TIGHT = fit.FitParams(girdle_prior_weight=0.0, rtol=1e-6, atol=1e-7)
 
 _ADULT_LEFT = {  # metres, z up, subject facing -y; left side is +x
     "Head": (0.0, 0.0, 1.75), "Neck": (0.0, 0.0, 1.50), "Pelvis": (0.0, 0.0, 1.00),
@@ -80,7 +83,7 @@ def frames():
     for _ in range(8):
         pose = random_pose(rng)
         sg = fit.sample_graph_from_joints(pose)
-        init = fit.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph)
+        init = fit_init.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph)
         out.append((pose, sg, np.asarray(init)))
     return out
 
@@ -103,7 +106,7 @@ def test_sampled_graph_is_a_tree_rooted_at_the_head():
 
 def test_known_poses_are_recovered_with_exact_bone_lengths(frames):
     for pose, sg, init in frames:
-        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled)
+        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled, params=PLAIN)
         assert int(res.result) == 0, fit.result_message(res.result)
         np.testing.assert_allclose(bone_lengths_of(res.joints), TEMPLATE.bone_lengths, atol=BONE_LENGTH_TOL)
         assert joint_errors(res.joints, pose).max() < POSE_TOL
@@ -144,7 +147,7 @@ def test_perturbed_initialisation_converges_to_the_same_pose(frames):
         init = perturbed(scale)
         assert joint_errors(init, pose).max() > 0.05  # a real perturbation
         np.testing.assert_allclose(bone_lengths_of(init), lengths, atol=1e-9)
-        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled)
+        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled, params=PLAIN)
         assert int(res.result) == 0
         np.testing.assert_allclose(bone_lengths_of(res.joints), lengths, atol=BONE_LENGTH_TOL)
         assert joint_errors(res.joints, pose).max() < POSE_TOL
@@ -164,7 +167,7 @@ def test_initialisation_from_labels(frames):
             expected = max(gap - reach, 0.0)
             assert abs(joint_errors(init[e], sg.labelled[LABELLED_JOINTS.index(end)]) - expected) < 1e-3, end
         # Without the graph the bends are the template's: still exact lengths, still on the labels.
-        plain = np.asarray(fit.init_joints_from_labels(sg.labelled, TEMPLATE))
+        plain = np.asarray(fit_init.init_joints_from_labels(sg.labelled, TEMPLATE))
         np.testing.assert_allclose(bone_lengths_of(plain), TEMPLATE.bone_lengths, atol=1e-5)
         assert joint_errors(plain[JOINT_INDEX["Pelvis"]], pose[JOINT_INDEX["Pelvis"]]) < 1e-5
     # The graph-aware bends put elbows and knees near the truth more often than not.
@@ -184,10 +187,10 @@ def test_left_axis_sets_the_initial_torso():
         left = pose[JOINT_INDEX["HipL"]] - pose[JOINT_INDEX["HipR"]]
         left = (left / np.linalg.norm(left)).astype(np.float32)
         for graph in (None, sg.graph):
-            init = np.asarray(fit.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=left))
+            init = np.asarray(fit_init.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=left))
             np.testing.assert_allclose(bone_lengths_of(init), TEMPLATE.bone_lengths, atol=1e-5)
             assert joint_errors(init[girdle], pose[girdle]).max() < 0.06  # torso turned <= 0.15 rad
-            flipped = np.asarray(fit.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=-left))
+            flipped = np.asarray(fit_init.init_joints_from_labels(sg.labelled, TEMPLATE, graph, left_axis=-left))
             assert joint_errors(flipped[girdle], pose[girdle]).min() > 0.1
 
 
@@ -196,9 +199,9 @@ def test_fit_from_labels_is_the_initialisation_then_the_fit(frames):
     pose, sg, _ = frames[0]
     mask = np.array([True] * 6 + [False])  # the pelvis label missing
     left = (pose[JOINT_INDEX["HipL"]] - pose[JOINT_INDEX["HipR"]]).astype(np.float32)
-    init, res = fit.fit_from_labels(sg.graph, TEMPLATE, sg.labelled, mask, left_axis=left)
-    init2 = fit.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph, mask, left_axis=left)
-    res2 = fit.fit_skeleton(sg.graph, TEMPLATE, init2, sg.labelled, mask)
+    init, res = fit.fit_from_labels(sg.graph, TEMPLATE, sg.labelled, mask, PLAIN, left_axis=left)
+    init2 = fit_init.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph, mask, left_axis=left)
+    res2 = fit.fit_skeleton(sg.graph, TEMPLATE, init2, sg.labelled, mask, PLAIN)
     np.testing.assert_allclose(init, init2, atol=1e-6)
     np.testing.assert_allclose(res.joints, res2.joints, atol=1e-5)
     assert int(res.result) == 0 and joint_errors(res.joints, pose).max() < POSE_TOL
@@ -215,15 +218,15 @@ def test_missing_labels_and_no_graph_do_not_fail(frames):
     mask[LABELLED_JOINTS.index("HandL")] = False
     labelled = sg.labelled.copy()
     labelled[LABELLED_JOINTS.index("HandL")] = np.nan  # an unknown label must not leak NaNs
-    init2 = fit.init_joints_from_labels(labelled, TEMPLATE, sg.graph, mask)
+    init2 = fit_init.init_joints_from_labels(labelled, TEMPLATE, sg.graph, mask)
     assert np.all(np.isfinite(init2))
-    res = fit.fit_skeleton(sg.graph, TEMPLATE, init2, labelled, mask)
+    res = fit.fit_skeleton(sg.graph, TEMPLATE, init2, labelled, mask, PLAIN)
     assert np.all(np.isfinite(res.joints))
     np.testing.assert_allclose(bone_lengths_of(res.joints), TEMPLATE.bone_lengths, atol=BONE_LENGTH_TOL)
     # The graph alone still places the unlabelled hand's arm.
     assert joint_errors(res.joints, pose).max() < 0.05
     empty = sg.graph._replace(mask=jnp.zeros_like(sg.graph.mask))
-    res = fit.fit_skeleton(empty, TEMPLATE, init, sg.labelled)
+    res = fit.fit_skeleton(empty, TEMPLATE, init, sg.labelled, params=PLAIN)
     assert np.all(np.isfinite(res.joints))
     np.testing.assert_allclose(bone_lengths_of(res.joints), TEMPLATE.bone_lengths, atol=BONE_LENGTH_TOL)
 
@@ -244,7 +247,7 @@ def test_spurious_branch_does_not_move_the_fit(frames):
         parent[n], mask[n], prev = prev, True, n
         n += 1
     noisy = PaddedGraph(jnp.asarray(pos), jnp.asarray(parent), jnp.asarray(mask), g.radius)
-    res = fit.fit_skeleton(noisy, TEMPLATE, init, sg.labelled)
+    res = fit.fit_skeleton(noisy, TEMPLATE, init, sg.labelled, params=PLAIN)
     assert joint_errors(res.joints, pose).max() < POSE_TOL
 
 
@@ -253,8 +256,8 @@ def test_noisy_graph_fits_within_a_few_centimetres():
     for seed in range(3):
         pose = random_pose(rng)
         sg = fit.sample_graph_from_joints(pose, noise=0.01, seed=seed)
-        init = fit.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph)
-        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled)
+        init = fit_init.init_joints_from_labels(sg.labelled, TEMPLATE, sg.graph)
+        res = fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled, params=PLAIN)
         np.testing.assert_allclose(bone_lengths_of(res.joints), TEMPLATE.bone_lengths, atol=BONE_LENGTH_TOL)
         assert np.median(joint_errors(res.joints, pose)) < 0.02
 
@@ -278,9 +281,9 @@ def test_vmap_and_batch_agree_with_per_frame_fits(frames):
     graphs = jax.tree.map(lambda *x: jnp.stack(x), *[sg.graph for _, sg, _ in frames[:4]])
     inits = jnp.stack([init for _, _, init in frames[:4]])
     labelled = jnp.stack([sg.labelled for _, sg, _ in frames[:4]])
-    single = [fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled) for _, sg, init in frames[:4]]
+    single = [fit.fit_skeleton(sg.graph, TEMPLATE, init, sg.labelled, params=PLAIN) for _, sg, init in frames[:4]]
     for vectorize in (False, True):
-        batch = fit.fit_batch(graphs, TEMPLATE, inits, labelled, vectorize=vectorize)
+        batch = fit.fit_batch(graphs, TEMPLATE, inits, labelled, params=PLAIN, vectorize=vectorize)
         assert batch.joints.shape == (4, 15, 3) and batch.result.shape == (4,)
         for i, res in enumerate(single):
             np.testing.assert_allclose(batch.joints[i], res.joints, atol=1e-4)
@@ -365,8 +368,8 @@ def test_builtin_asf_template_fits_its_own_poses():
     template = template_from_asf(builtin_skeleton())
     pose = random_pose(np.random.default_rng(2), template)
     sg = fit.sample_graph_from_joints(pose)
-    init = fit.init_joints_from_labels(sg.labelled, template, sg.graph)
-    res = fit.fit_skeleton(sg.graph, template, init, sg.labelled)
+    init = fit_init.init_joints_from_labels(sg.labelled, template, sg.graph)
+    res = fit.fit_skeleton(sg.graph, template, init, sg.labelled, params=PLAIN)
     np.testing.assert_allclose(bone_lengths_of(res.joints), template.bone_lengths, atol=BONE_LENGTH_TOL)
     assert joint_errors(res.joints, pose).max() < POSE_TOL
 
@@ -406,26 +409,26 @@ def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     pose = np.asarray(TEMPLATE.rest_positions, np.float64)  # arms hanging at the sides
     graph, labelled = _merged_arms_graph(pose)
     mask = np.ones(7, bool)
-    init = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, graph))
+    init = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, graph))
     lengths = jnp.asarray(TEMPLATE.bone_lengths, jnp.float32)
-    arms, elbows, shoulders = fit._ARM_BONES, [J["ElbowL"], J["ElbowR"]], [J["ShoulderL"], J["ShoulderR"]]
+    arms, elbows, shoulders = fit_common.ARM_BONES, [J["ElbowL"], J["ElbowR"]], [J["ShoulderL"], J["ShoulderR"]]
     # Each hand's branch leaves the trunk at the pelvis: 0.26 m off the trunk, under 0.85 x the
     # arm's 0.55 m, so the arm's bones are drawn to no edge; where the graph has the whole arm,
     # they are.
-    args, _ = fit._prepare_args(graph, lengths, init, labelled, mask, fit.FitParams())
+    args, _ = fit._prepare_args(graph, lengths, init, labelled, mask, PLAIN)
     assert np.all(np.asarray(args.bone_w)[arms] == 0) and np.all(np.asarray(args.bone_w)[~arms] > 0)
     whole = fit.sample_graph_from_joints(pose)
-    args, _ = fit._prepare_args(whole.graph, lengths, pose, jnp.asarray(whole.labelled), mask, fit.FitParams())
+    args, _ = fit._prepare_args(whole.graph, lengths, pose, jnp.asarray(whole.labelled), mask, PLAIN)
     assert np.all(np.asarray(args.bone_w) > 0)
     # The labels, the bone lengths and the initialisation then hold the arms at the sides.
-    res = fit.fit_skeleton(graph, TEMPLATE, init, labelled)
+    res = fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=PLAIN)
     joints = np.asarray(res.joints)
     assert int(res.result) == 0  # the elbows' hold keeps the solve well posed
     assert np.all(joint_errors(joints[elbows], pose[elbows]) < 0.02)
     assert np.all(joint_errors(joints[shoulders], pose[shoulders]) < 0.02)
     # Drawn to their whole branch (free_arm_length=0), the arms fold onto the spine: the elbows
     # end within 1 cm of the torso's axis (x = 0), 27 cm from the truth.
-    folded = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=fit.FitParams(free_arm_length=0.0)).joints)
+    folded = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=fit.FitParams(girdle_prior_weight=0.0, free_arm_length=0.0)).joints)
     assert np.all(np.abs(folded[elbows, 0]) < 0.01) and np.all(joint_errors(folded[elbows], pose[elbows]) > 0.2)
 
 
@@ -439,7 +442,7 @@ def test_an_arm_along_the_torso_starts_with_its_elbow_at_the_side_of_the_hull(tr
     for s, x in (("L", 0.12), ("R", -0.12)):
         pose[J["Hand" + s]] = (x, -0.25, 1.30)
     graph, labelled = _merged_arms_graph(pose, trunk_radius=trunk_radius)
-    init = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, graph))
+    init = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, graph))
     lengths = dict(zip(BONES, TEMPLATE.bone_lengths))
     nodes, radius = np.asarray(graph.positions)[np.asarray(graph.mask)], np.asarray(graph.radius)[np.asarray(graph.mask)]
 
@@ -466,7 +469,7 @@ def test_an_arm_along_the_torso_starts_with_its_elbow_at_the_side_of_the_hull(tr
             assert depth(lowest) < 0 and depth(elbow) > 0.01
         # the circle's point of least height plus distance of its depth from 5 cm: 36 bends 10
         # degrees apart (4 cm of arc) find it within 3 cm
-        best = min(circle, key=lambda p: p[2] + abs(depth(p) - fit._ELBOW_DEPTH))
+        best = min(circle, key=lambda p: p[2] + abs(depth(p) - fit_init.InitParams().elbow_depth))
         assert np.linalg.norm(elbow - best) < 0.03
     # Where the graph has the whole arm, its bend comes from the graph: the true elbows here are
     # held out sideways at shoulder height, far from the lowest bend
@@ -477,7 +480,7 @@ def test_an_arm_along_the_torso_starts_with_its_elbow_at_the_side_of_the_hull(tr
         raised[J["Elbow" + s]] = raised[J["Shoulder" + s]] + l1 * out / np.linalg.norm(out)
         raised[J["Hand" + s]] = raised[J["Elbow" + s]] + l2 * forward / np.linalg.norm(forward)
     whole = fit.sample_graph_from_joints(raised)
-    init = np.asarray(fit.init_joints_from_labels(whole.labelled, TEMPLATE, whole.graph))
+    init = np.asarray(fit_init.init_joints_from_labels(whole.labelled, TEMPLATE, whole.graph))
     assert np.all(joint_errors(init[[J["ElbowL"], J["ElbowR"]]], raised[[J["ElbowL"], J["ElbowR"]]]) < 0.05)
 
 
@@ -517,8 +520,8 @@ def test_shoulder_axis_turns_the_shoulders_against_the_hips():
     left = np.array([0.0, 1.0, 0.0], np.float32)  # the legs' left: +y
     turn = np.radians(35.0)
     chest = np.array([-np.sin(turn), np.cos(turn), 0.0], np.float32)  # +y turned 35 degrees about z
-    base = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left))
-    turned = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=chest))
+    base = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, left_axis=left))
+    turned = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=chest))
 
     def yaw(joints, a, b):
         v = joints[J[a]] - joints[J[b]]
@@ -528,9 +531,9 @@ def test_shoulder_axis_turns_the_shoulders_against_the_hips():
     assert yaw(turned, "HipL", "HipR") == pytest.approx(yaw(base, "HipL", "HipR"), abs=0.1)
     assert yaw(turned, "ShoulderL", "ShoulderR") - yaw(base, "ShoulderL", "ShoulderR") == pytest.approx(35.0, abs=0.5)
     # the chest's axis has no sign of its own (the torso's decides), and zeros mean none
-    flipped = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=-chest))
+    flipped = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=-chest))
     np.testing.assert_allclose(flipped, turned, atol=1e-5)
-    none = np.asarray(fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(3)))
+    none = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(3)))
     np.testing.assert_allclose(none, base, atol=1e-5)
     with pytest.raises((InputError, TypeCheckError), match="shoulder_axis"):
-        fit.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(2))
+        fit_init.init_joints_from_labels(labelled, TEMPLATE, left_axis=left, shoulder_axis=np.zeros(2))

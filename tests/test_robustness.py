@@ -25,7 +25,7 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from jaxskel import body, builtin, carve, fit, match, mocap, pipeline, render, skeleton
+from jaxskel import body, builtin, carve, fit, fit_init, match, mocap, pipeline, render, skeleton
 from jaxskel.camera import Rig, look_at_camera, ring_rig
 from jaxskel.graph import PaddedGraph
 from jaxskel.grid import GridSpec
@@ -666,5 +666,5 @@ def test_fitted_bone_lengths_are_the_templates(builtin_template, seed, limb_angl
     assert np.all(np.isfinite(joints))
     np.testing.assert_allclose(bone_lengths(joints), template.bone_lengths, atol=BONE_LENGTH_TOL)
     # the pipeline's own initialisation from the same labels keeps them too
-    start = np.asarray(fit.init_joints_from_labels(labelled.astype(np.float32), template, sg.graph, mask), np.float64)
+    start = np.asarray(fit_init.init_joints_from_labels(labelled.astype(np.float32), template, sg.graph, mask), np.float64)
     np.testing.assert_allclose(bone_lengths(start), template.bone_lengths, atol=BONE_LENGTH_TOL)

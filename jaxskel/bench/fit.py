@@ -2,7 +2,7 @@
 
 Input: graphs sampled every 3 cm along known poses of a hand-made adult template (1 cm jitter on
 every node), padded to 256 nodes, labels at the graph's nodes for the seven labelled joints,
-initialisation from the labels with the graph (:func:`jaxskel.fit.init_joints_from_labels`).
+initialisation from the labels with the graph (:func:`jaxskel.fit_init.init_joints_from_labels`).
 
 Measured in one process on the same frames (medians over frames and repeats; the CPU is shared, so
 medians, never means):
@@ -10,7 +10,7 @@ medians, never means):
 - ``jaxskel_ms``: :func:`jaxskel.fit.fit_skeleton`, one frame per call (the public entry point).
 - ``batched_ms``: per frame, ``fit_batch(..., vectorize=True)`` (``vmap``); ``mapped_ms``: per frame,
   ``fit_batch`` (``lax.map``, the default).
-- ``init_ms``: :func:`jaxskel.fit.init_joints_from_labels` with the graph.
+- ``init_ms``: :func:`jaxskel.fit_init.init_joints_from_labels` with the graph.
 - ``solvers``: each optimistix solver (Levenberg-Marquardt with Cholesky normal equations or QR,
   Gauss-Newton, dogleg): ms per frame, median steps, frames with a joint more than 5 cm off, median error.
 - ``scipy_lm_ms``: peer, SciPy's MINPACK Levenberg-Marquardt (``least_squares(method="lm")``) on the
@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxskel import fit
+from jaxskel import fit, fit_init
 from jaxskel.skeleton import Template, random_pose, symmetric_template
 
 # A frame counts as failed when a joint is farther than this from the truth: with 1 cm of jitter on
@@ -65,7 +65,7 @@ def make_frames(n: int, seed: int = 0, noise: float = NOISE_M):
         poses.append(pose)
         graphs.append(sg.graph)
         labelled.append(jnp.asarray(sg.labelled))
-    inits = [fit.init_joints_from_labels(lab, template, g) for lab, g in zip(labelled, graphs)]
+    inits = [fit_init.init_joints_from_labels(lab, template, g) for lab, g in zip(labelled, graphs)]
     return template, poses, graphs, labelled, inits
 
 
@@ -207,8 +207,8 @@ def run_cmu(quick: bool = False) -> dict:
 
     def init_frame(i):
         f = frames[i]
-        return fit.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"],
-                                           shoulder_axis=f["shoulder_axis"])
+        return fit_init.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"],
+                                                shoulder_axis=f["shoulder_axis"])
 
     ms = _frames_ms({"fit": fit_frame, "init": init_frame}, len(frames), 3 if quick else 5)
     results = [fit_frame(i) for i in range(len(frames))]
@@ -243,7 +243,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
         })
     fns = {
         "jaxskel": lambda i: fit.fit_skeleton(graphs[i], template, inits[i], labelled[i]),
-        "init": lambda i: fit.init_joints_from_labels(labelled[i], template, graphs[i]),
+        "init": lambda i: fit_init.init_joints_from_labels(labelled[i], template, graphs[i]),
     }
     for name, prm in variants.items():
         fns[name] = lambda i, prm=prm: fit.fit_joints(graphs[i], lengths, inits[i], labelled[i], mask, prm)
