@@ -99,6 +99,8 @@ def prune_graph(
     if graph.n_nodes <= 2:
         return graph
     tree = _PruneTree.of(graph)
+    if tree.n_ends <= min_end_nodes:
+        return graph
     threshold = _short_thresholds(graph, prune_factor, min_length)
     height, rise = _rise_on_upper_body(graph, rise_weight, upper_body)
     discount = _cut_loop_discounts(graph, tree, cut_weight, cut_gap, min_end_nodes)
