@@ -4,7 +4,8 @@
 one at a time, shortest first: the paper's pruning. Two additions change only the order in which
 the short branches go, each a named step that one parameter value switches off:
 
-- the rise on the upper body (:func:`_rise_on_upper_body`; ``rise_weight=0``: off),
+- the rise on the upper body (:func:`_rise_on_upper_body`; ``rise_weight=0``: off; ``upper_body``
+  only sets which junctions it counts at),
 - the ends at cut loops (:func:`_cut_loop_discounts`; ``cut_weight=0``: off).
 
 Two more bounds come with the defaults: a smallest threshold (``min_length=0``: none) and a least
