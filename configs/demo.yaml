@@ -10,6 +10,5 @@ rig:
 grid:
   shape: [96, 96, 128]
   voxel_size: 0.015
-  # Frames this grid cuts (raised hands, arms spread) are carved again on a larger grid of
-  # the same voxels; null: the paper's grid alone.
-  fallback_shape: [128, 128, 144]
+  # fallback_shape: the method's (default: frames this grid cuts, raised hands or arms spread,
+  # are carved again on a 128 x 128 x 144 grid of the same voxels; paper: null, this grid alone).

@@ -122,13 +122,13 @@ def sequence_rig(config: ExperimentConfig, positions: np.ndarray):
 
 
 def pipeline_options(config: ExperimentConfig):
-    """The pipeline's options from a config's stage sections (validated against each stage's dataclass)."""
+    """The pipeline's options of a config: its grid and its stage sections (already typed and checked)."""
     from jaxskel import pipeline
+    from jaxskel.config import STAGE_SECTIONS
 
-    return pipeline.options_from_sections(
+    return pipeline.PipelineOptions(
         grid_shape=config.grid.shape, voxel_size=config.grid.voxel_size, fallback_grid_shape=config.grid.fallback_shape,
-        carve=config.carve, scoop=config.scoop, prune=config.prune, match=config.match, fit=config.fit,
-        elbows=config.elbows,
+        **{name: getattr(config, name) for name in STAGE_SECTIONS},
     )
 
 

@@ -30,11 +30,11 @@ def _cmd_run(args) -> int:
     except ConfigError as err:
         if err.path is not None:
             raise
-        # Keys checked while running (data.cmu_dir, rig.file) belong to the config named on the command line.
-        from jaxskel.config import key_line
+        # Keys checked while running (data.cmu_dir, rig.file) belong to the config named on the
+        # command line, the files it extends or a --set.
+        from jaxskel.config import locate_in_config
 
-        line = None if err.key is None else key_line(Path(args.config), err.key)
-        raise ConfigError(err.problem, key=err.key, path=args.config, line=line) from err
+        raise locate_in_config(err, args.config, args.set or []) from err
     return 0
 
 

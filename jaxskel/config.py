@@ -1,18 +1,22 @@
 """Experiment configs: YAML files loaded into typed, frozen dataclasses.
 
 A config may ``extends: other.yaml`` (a path relative to the config's folder); its keys override the
-parent's, merged section by section. Unknown keys, wrong types and missing files raise
-:class:`~jaxskel.errors.ConfigError` naming the key and the file. ``--set key.sub=value`` overrides
-(values parsed as YAML) apply after loading. The resolved config, written beside a run's results,
-reproduces the run exactly.
+parent's, merged section by section. ``--set key.sub=value`` overrides (values parsed as YAML) apply
+after loading. ``method`` (``default`` or ``paper``, :data:`jaxskel.pipeline.PRESETS`) picks the
+preset whose values the stage sections then override. Each stage section is that stage's own
+parameter structure (``match``: :class:`jaxskel.match.MatchOptions`...), checked as the config
+loads: an unknown key, a wrong type or a bad value raises :class:`~jaxskel.errors.ConfigError`
+naming the key, where it came from (``file:line`` or ``--set KEY=VALUE``) and what is expected,
+before any frame runs. The resolved config, written beside a run's results, loads back to the same
+config and reproduces the run exactly.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import re
-import dataclasses
 import types
 import typing
 from pathlib import Path
@@ -20,7 +24,9 @@ from typing import Any, Literal
 
 import yaml
 
-from jaxskel.errors import ConfigError
+from jaxskel import fit, fit_init, match, pipeline, rules, scoop
+from jaxskel.errors import ConfigError, InputError
+from jaxskel.grid import PAPER_SHAPE, PAPER_VOXEL_SIZE
 
 
 class _FieldError(ConfigError, ValueError):
@@ -50,12 +56,31 @@ def _optional(test):
     return lambda value: value is None or test(value)
 
 
+DATA_ROOT_VARIABLES = ("$JAXSKEL_DATA", "${JAXSKEL_DATA}")
+
+
+def _in_data_root(path: str | None) -> str | None:
+    """``path`` with a leading ``$JAXSKEL_DATA`` replaced by the data folder."""
+    for variable in DATA_ROOT_VARIABLES:
+        if path is not None and (path == variable or path.startswith(variable + "/")):
+            from jaxskel import datasets
+
+            try:
+                root = datasets.data_root()
+            except InputError as err:
+                raise _FieldError("cmu_dir", str(err)) from None
+            return str(root) + path[len(variable):]
+    return path
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Which frames a run evaluates.
 
     ``source``: ``builtin`` (the procedural walk) or ``cmu``. ``cmu_dir``: folder with
-    ``<subject>/<subject>.asf`` and ``<subject>/<trial>.amc``; null means ``$JAXSKEL_DATA/cmu``.
+    ``<subject>/<subject>.asf`` and ``<subject>/<trial>.amc``; null means ``$JAXSKEL_DATA/cmu``, and
+    a path that starts with ``$JAXSKEL_DATA`` starts in the data folder (:func:`jaxskel.datasets.data_root`,
+    which looks beside the checkout when the variable is not set).
     ``sequences``: trial names such as ``13_29``. ``frame_step``: evaluate every k-th frame.
     ``max_frames``: at most this many evaluated frames per sequence (null: all).
     """
@@ -68,6 +93,7 @@ class DataConfig:
     builtin_seconds: float = 4.0
 
     def __post_init__(self):
+        object.__setattr__(self, "cmu_dir", _in_data_root(self.cmu_dir))
         _check(self, {
             "frame_step": (lambda v: v >= 1, "an integer >= 1"),
             "max_frames": (_optional(lambda v: v >= 1), "an integer >= 1 or null"),
@@ -106,12 +132,13 @@ class GridConfig:
     """The fine voxel grid (paper: 96 x 96 x 128 voxels of 15 mm).
 
     ``fallback_shape``: a larger grid of the same voxels for the frames whose hull the first grid
-    cuts (``PipelineOptions.fallback_grid_shape``); null carves on ``shape`` alone.
+    cuts (``PipelineOptions.fallback_grid_shape``, :func:`jaxskel.rules.recarve_if_cut`); null
+    carves on ``shape`` alone (the paper's method).
     """
 
-    shape: tuple[int, int, int] = (96, 96, 128)
-    voxel_size: float = 0.015
-    fallback_shape: tuple[int, int, int] | None = (128, 128, 144)
+    shape: tuple[int, int, int] = PAPER_SHAPE
+    voxel_size: float = PAPER_VOXEL_SIZE
+    fallback_shape: tuple[int, int, int] | None = rules.FALLBACK_GRID_SHAPE
 
     def __post_init__(self):
         _check(self, {
@@ -156,33 +183,56 @@ class SweepConfig:
     values: tuple[Any, ...] = ()
 
 
+#: The stage sections of a config: the :class:`jaxskel.pipeline.PipelineOptions` field each sets.
+STAGE_SECTIONS = ("carve", "scoop", "prune", "match", "template", "chest", "fit_init", "fit", "elbows")
+
+
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
-    """A whole experiment. ``experiment`` names the runner in ``experiments/`` (``evaluate``,
-    ``sweep``). Stage sections (``carve``, ``scoop``, ``prune``, ``match``, ``fit``, ``elbows``) hold the
-    keyword arguments of that stage's parameters and are validated against them. ``workers``: local
-    worker processes (null: one per core). ``report_timing``: put median stage times in
-    metrics.json (the one field that differs between two runs of the same config; set false for
-    bit-identical metrics)."""
+    """A whole experiment. ``experiment`` names the runner (``evaluate``, ``sweep``). ``method``
+    (``default`` or ``paper``): the preset of :data:`jaxskel.pipeline.PRESETS` that the stage
+    sections start from. The stage sections (:data:`STAGE_SECTIONS`) are the fields of
+    :class:`jaxskel.pipeline.PipelineOptions` of the same names. ``workers``: local worker
+    processes (null: one per core). ``report_timing``: put median stage times in metrics.json (the
+    one field that differs between two runs of the same config; set false for bit-identical
+    metrics)."""
 
     name: str = "experiment"
     experiment: Literal["evaluate", "sweep"] = "evaluate"
+    method: Literal["default", "paper"] = "default"
     data: DataConfig = DataConfig()
     rig: RigConfig = RigConfig()
     grid: GridConfig = GridConfig()
     noise: NoiseConfig = NoiseConfig()
-    carve: dict = dataclasses.field(default_factory=dict)
-    scoop: dict = dataclasses.field(default_factory=dict)
-    match: dict = dataclasses.field(default_factory=dict)
-    fit: dict = dataclasses.field(default_factory=dict)
+    carve: pipeline.CarveParams = pipeline.CarveParams()
+    scoop: scoop.ScoopParams = scoop.ScoopParams()
+    prune: pipeline.PruneParams = pipeline.PruneParams()
+    match: match.MatchOptions = match.MatchOptions()
+    template: pipeline.TemplateParams = pipeline.TemplateParams()
+    chest: rules.ChestParams = rules.ChestParams()
+    fit_init: fit_init.InitParams = fit_init.InitParams()
+    fit: fit.FitParams = fit.FitParams()
+    elbows: rules.ElbowParams = rules.ElbowParams()
     sweep: SweepConfig = SweepConfig()
-    prune: dict = dataclasses.field(default_factory=dict)
-    elbows: dict = dataclasses.field(default_factory=dict)
     workers: int | None = None
     report_timing: bool = True
 
     def __post_init__(self):
         _check(self, {"workers": (_optional(lambda v: v >= 1), "a number of worker processes >= 1 or null")})
+        if self.rig.file is None and self.carve.min_views > self.rig.n_cameras:
+            raise _FieldError("carve.min_views", f"expected at most rig.n_cameras = {self.rig.n_cameras} "
+                                                 f"(the cameras that can see a voxel), got {self.carve.min_views}")
+        if self.data.source == "cmu" and not self.data.sequences:
+            raise _FieldError("data.sequences", "expected at least one sequence for source 'cmu'")
+
+
+def method_sections(method: str) -> dict:
+    """The raw config sections (plain data) of the preset ``method``: what a config's own keys override."""
+    options = pipeline.PRESETS[method]
+    sections = {name: to_dict(getattr(options, name)) for name in STAGE_SECTIONS}
+    fallback = options.fallback_grid_shape
+    sections["grid"] = {"fallback_shape": None if fallback is None else list(fallback)}
+    return sections
 
 
 # ------------------------------------------------------------------------------------------------
@@ -235,26 +285,79 @@ def _yaml_load_file(path: Path):
 
 
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    """Load ``path`` (following ``extends``), apply ``key=value`` overrides, validate."""
+    """Load ``path`` (following ``extends``), apply ``key=value`` overrides, start the stage sections
+    from the preset of ``method`` and check everything, the sweep's values included."""
     path = Path(path)
     files: list[Path] = []
     raw = _load_raw(path, seen=(), files=files)
-    overridden = []
+    sets: list[tuple[str, str]] = []
     for item in overrides:
         key, value = _parse_override(item, path)
-        _set_dotted(raw, key, value, path)
-        overridden.append(key)
+        _set_dotted(raw, key, value, item)
+        sets.append((key, item))
     try:
-        return build(ExperimentConfig, raw, path)
+        config = build(ExperimentConfig, with_method(raw), path)
+        _check_sweep(config)
+        return config
     except ConfigError as err:
-        if err.key is None or err.line is not None or any(_same_branch(err.key, k) for k in overridden):
-            raise
-        # Point at the file (this one or one it extends) and line that set the key.
-        for file in files:
-            line = key_line(file, err.key)
-            if line is not None:
-                raise ConfigError(err.problem, key=err.key, path=file, line=line) from None
-        raise
+        raise locate(err, files, sets) from None
+
+
+def with_method(raw: dict) -> dict:
+    """``raw`` over the sections of its ``method``'s preset (an unknown method is left to :func:`build`)."""
+    method = raw.get("method", "default")
+    if not isinstance(method, str) or method not in pipeline.PRESETS:
+        return raw
+    return _merge(method_sections(method), raw)
+
+
+def locate(err: ConfigError, files: list[Path], sets: list[tuple[str, str]] = ()) -> ConfigError:
+    """``err`` naming where its key came from: the last ``--set`` on its branch, else the first of
+    ``files`` (the config, then those it extends) that sets it, with the line."""
+    if err.key is None or err.line is not None or (err.path or "").startswith("--set "):
+        return err
+    for key, item in reversed(list(sets)):
+        if _same_branch(err.key, key):
+            return ConfigError(err.problem, key=err.key, path=f"--set {item}")
+    for file in files:
+        line = key_line(Path(file), err.key)
+        if line is not None:
+            return ConfigError(err.problem, key=err.key, path=file, line=line)
+    return err
+
+
+def locate_in_config(err: ConfigError, path: str | Path, overrides=()) -> ConfigError:
+    """:func:`locate` for an error met while running the config ``path`` with ``overrides`` (a
+    folder or file a key names that does not exist): the config itself where no file sets the key."""
+    files: list[Path] = []
+    try:
+        _load_raw(Path(path), seen=(), files=files)
+    except ConfigError:
+        pass
+    sets = [(item.split("=", 1)[0].strip(), item) for item in overrides if "=" in item]
+    located = locate(err, files or [Path(path)], sets)
+    return located if located.path is not None else ConfigError(err.problem, key=err.key, path=path)
+
+
+def _check_sweep(config: ExperimentConfig) -> None:
+    """Every value of the sweep gives a valid config (so a bad one fails before the first run)."""
+    key, values = config.sweep.key, config.sweep.values
+    if not key:
+        return
+    for i, value in enumerate(values):
+        raw = to_dict(config)
+        raw.pop("sweep")
+        node = raw
+        *parents, last = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {}) if isinstance(node, dict) else None
+        if not isinstance(node, dict):
+            raise ConfigError("cannot set a sub-key of a non-mapping value", key="sweep.key")
+        node[last] = {**node.get(last, {}), **value} if isinstance(value, dict) and isinstance(node.get(last), dict) else value
+        try:
+            build(ExperimentConfig, raw, None)
+        except ConfigError as err:
+            raise ConfigError(f"{err.key}: {err.problem}", key=f"sweep.values[{i}]") from None
 
 
 def _same_branch(a: str, b: str) -> bool:
@@ -294,6 +397,9 @@ def _load_raw(path: Path, seen: tuple[Path, ...], files: list[Path]) -> dict:
     raw = _yaml_load_file(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"expected a mapping at the top level, got {type(raw).__name__}", path=path)
+    if not raw:
+        raise ConfigError("the config is empty: expected at least a name (and extends: another config, or sections)",
+                          path=path)
     parent = raw.pop("extends", None)
     if parent is None:
         return raw
@@ -323,16 +429,17 @@ def _parse_override(item: str, path: Path) -> tuple[str, Any]:
     try:
         return key.strip(), _yaml_load(text)
     except yaml.YAMLError as err:
-        raise ConfigError(f"override value {text!r} is not valid YAML: {err}", key=key, path=path) from None
+        problem = " ".join(str(getattr(err, "problem", None) or err).split())
+        raise ConfigError(f"not valid YAML: {problem}", key=key.strip(), path=f"--set {item}") from None
 
 
-def _set_dotted(raw: dict, key: str, value: Any, path: Path) -> None:
+def _set_dotted(raw: dict, key: str, value: Any, item: str) -> None:
     node = raw
     parts = key.split(".")
     for part in parts[:-1]:
         child = node.setdefault(part, {})
         if not isinstance(child, dict):
-            raise ConfigError(f"cannot set a sub-key of a non-mapping value {child!r}", key=key, path=path)
+            raise ConfigError(f"cannot set a sub-key of a non-mapping value {child!r}", key=key, path=f"--set {item}")
         node = child
     node[parts[-1]] = value
 
@@ -354,8 +461,31 @@ def build(cls, raw: Any, path: Path | None, prefix: str = ""):
         return cls(**kwargs)
     except _FieldError as err:
         raise ConfigError(err.problem, key=f"{prefix}{err.field}", path=path) from None
+    except InputError as err:
+        field, problem = _failing_field(cls, kwargs, err)
+        raise ConfigError(problem, key=f"{prefix}{field}" if field else prefix.rstrip(".") or None, path=path) from None
     except (TypeError, ValueError) as err:
         raise ConfigError(str(err), key=prefix.rstrip(".") or None, path=path) from None
+
+
+def _failing_field(cls, kwargs: dict, err: InputError) -> tuple[str | None, str]:
+    """(field, problem) of a parameter class's InputError: the field its message starts with
+    (``Class.field: ...`` or ``field: ...``), else the first keyword that fails on its own."""
+    message = " ".join(str(err).split())
+    found = re.match(r"^(?:[A-Za-z_]\w*\.)?([A-Za-z_]\w*): (.*)$", message)
+    if found and found.group(1) in kwargs:
+        return found.group(1), found.group(2)
+    for name, value in kwargs.items():
+        try:
+            cls(**{name: value})
+        except InputError:
+            return name, found.group(2) if found else message
+    return None, message
+
+
+def _is_number_union(args) -> bool:
+    """A field typed as a number or an array (FitParams' traced floats): the config holds a float."""
+    return float in args and any(getattr(a, "__module__", "").startswith("jaxtyping") for a in args)
 
 
 def _coerce(hint, value, path, key):
@@ -363,6 +493,8 @@ def _coerce(hint, value, path, key):
     args = typing.get_args(hint)
     if dataclasses.is_dataclass(hint):
         return build(hint, value, path, key + ".")
+    if origin in (typing.Union, types.UnionType) and _is_number_union(args):
+        return _coerce(float, value, path, key)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -415,11 +547,6 @@ def _coerce(hint, value, path, key):
 def _describe(hint) -> str:
     args = [a for a in typing.get_args(hint) if a is not type(None)]
     return " or ".join(getattr(a, "__name__", str(a)) for a in args) + (" or null" if type(None) in typing.get_args(hint) else "")
-
-
-def stage_params(cls, section: dict, path: Path | None, key: str):
-    """A stage's parameter dataclass (``ScoopParams``...) from its config section, validated."""
-    return build(cls, section, path, key + ".")
 
 
 def to_dict(config) -> dict:

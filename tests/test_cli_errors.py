@@ -81,7 +81,7 @@ def test_run_non_utf8_config(capsys, in_tmp):
 def test_run_bad_override(capsys, in_tmp):
     (in_tmp / "c.yaml").write_text("name: x\n")
     code, _, err = run_cli(capsys, "run", "c.yaml", "--set", "rig.n_cameras=many")
-    assert_one_line_error(code, err, "c.yaml: key 'rig.n_cameras': expected an integer, got 'many'")
+    assert_one_line_error(code, err, "--set rig.n_cameras=many: key 'rig.n_cameras': expected an integer, got 'many'")
     code, _, err = run_cli(capsys, "run", "c.yaml", "--set", "rig.n_cameras")
     assert_one_line_error(code, err, "override 'rig.n_cameras': expected key=value")
 
@@ -91,6 +91,35 @@ def test_run_config_naming_a_missing_cmu_folder(capsys, in_tmp):
     (in_tmp / "c.yaml").write_text("name: x\ndata:\n  source: cmu\n  cmu_dir: no/such/folder\n  sequences: [13_29]\n")
     code, _, err = run_cli(capsys, "run", "c.yaml", "--out", "out", "--quiet")
     assert_one_line_error(code, err, "c.yaml:4: key 'data.cmu_dir': folder not found: no/such/folder")
+    code, _, err = run_cli(capsys, "run", "c.yaml", "--out", "out", "--quiet", "--set", "data.cmu_dir=no/where")
+    assert_one_line_error(code, err, "--set data.cmu_dir=no/where: key 'data.cmu_dir': folder not found: no/where")
+    assert not (in_tmp / "out").exists()
+
+
+@pytest.mark.parametrize("files, sets, message", [
+    ({"c.yaml": "name: x\n"}, ["match.cost=nonsense"],
+     "--set match.cost=nonsense: key 'match.cost': expected one of ['abs', 'huber', 'relative', 'squared']"),
+    ({"c.yaml": "name: x\nmatch: {cots: abs}\n"}, [],
+     "c.yaml:2: key 'match.cots': unknown key (known: arm_anchor, arm_axis, cost, cost_param, gamma, "),
+    ({"c.yaml": ""}, [], "c.yaml: the config is empty"),
+    ({"base.yaml": "name: b\nscoop:\n  block: 3\n", "c.yaml": "extends: base.yaml\nname: x\n"}, [],
+     "base.yaml:3: key 'scoop.block': expected 1 or 2 (voxels per block side), got 3"),
+    ({"c.yaml": "name: x\nmethod: paper\nfit:\n  solver: newton\n"}, [],
+     "c.yaml:4: key 'fit.solver': expected one of ('levenberg_marquardt', 'gauss_newton', 'dogleg'), got 'newton'"),
+])
+def test_bad_stage_configs_fail_before_any_frame_and_write_nothing(capsys, in_tmp, monkeypatch, files, sets, message):
+    from jaxskel import batch
+
+    def no_frame(*args, **kwargs):
+        raise AssertionError("a frame was run")
+
+    monkeypatch.setattr(batch, "run_batch", no_frame)
+    monkeypatch.setattr(batch, "process_chunk", no_frame)
+    for name, text in files.items():
+        (in_tmp / name).write_text(text)
+    code, _, err = run_cli(capsys, "run", "c.yaml", "--out", "out", "--quiet", *[a for s in sets for a in ("--set", s)])
+    assert_one_line_error(code, err, message)
+    assert not (in_tmp / "out").exists()  # no run folder, no config.yaml
 
 
 # ----------------------------------------------------------------------------------------------
