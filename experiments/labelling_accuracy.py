@@ -104,7 +104,7 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
 def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None,
         offset: int = 0, fallback: bool = True, n_cameras: int | None = None) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
-    from jaxskel import batch, datasets, match, pipeline, render, skeleton
+    from jaxskel import batch, datasets, match, pipeline, render, skeleton, template_graph
     from jaxskel.config import DataConfig, ExperimentConfig, RigConfig, build
     from jaxskel.skeleton import END_JOINTS
 
@@ -134,7 +134,7 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
         skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
         rig = batch.sequence_rig(cfg, positions)
         template = skeleton.template_from_asf(skel)
-        descriptors = {name: match.template_descriptors(template, **kw) for name, (_, kw) in methods.items()}
+        descriptors = {name: template_graph.template_descriptors(template, **kw) for name, (_, kw) in methods.items()}
         estimator = pipeline.PoseEstimator(rig, template, options)
         truth_all = skeleton.cmu_joints(positions, names)
         counts = {name: Counter() for name in methods}

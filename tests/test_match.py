@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxskel.graph import PaddedGraph
-from jaxskel.skeleton import BONES, END_JOINTS, JOINT_INDEX, JOINTS, LABELLED_JOINTS, Template
+from jaxskel.skeleton import BONES, END_JOINTS, JOINT_INDEX, JOINTS, Template
 
 # ------------------------------------------------------------------------------------------------
 # Synthetic body graphs (also used by jaxskel/bench/match.py)
@@ -207,10 +207,10 @@ def body_graph(template, rng, jitter=0.005, spurious=0, extreme=False, max_nodes
 def model_template_descriptors(template, **kwargs):
     """G' of ``template`` with the offsets that describe these synthetic graphs exactly: the root is
     HEAD_TOP above the Head joint and each leg runs knee-ankle-toe instead of knee-toe."""
-    from jaxskel import match
+    from jaxskel import template_graph
 
     straight = np.linalg.norm(template.rest_positions[JOINT_INDEX["FootL"]] - template.rest_positions[JOINT_INDEX["KneeL"]])
-    return match.template_descriptors(template, head_offset=HEAD_TOP, foot_offset=SHIN + np.hypot(*FOOT) - straight, **kwargs)
+    return template_graph.template_descriptors(template, head_offset=HEAD_TOP, foot_offset=SHIN + np.hypot(*FOOT) - straight, **kwargs)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -263,20 +263,6 @@ def random_tree(rng, n, max_nodes):
     return pad(positions, parent, max_nodes)
 
 
-# ------------------------------------------------------------------------------------------------
-# Geodesics
-
-
-@pytest.mark.parametrize("seed,n,max_nodes", [(0, 2, 8), (1, 17, 32), (2, 60, 64), (3, 150, 256), (4, 255, 256)])
-def test_geodesic_matrix_equals_dijkstra_on_random_trees(seed, n, max_nodes):
-    from jaxskel import match
-
-    graph = random_tree(np.random.default_rng(seed), n, max_nodes)
-    got = np.asarray(match.geodesic_matrix(graph))
-    np.testing.assert_allclose(got[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL, rtol=0)
-    assert np.all(np.isinf(got[n:, :])) and np.all(np.isinf(got[:, n:]))
-
-
 def _check_end_structure(graph, geo, max_end_nodes):
     """End nodes, their order, D and node-to-end distances against Dijkstra and a degree count."""
     dist = dijkstra_matrix(graph)
@@ -299,72 +285,22 @@ def _check_end_structure(graph, geo, max_end_nodes):
     assert bool(geo.valid)
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_end_nodes_and_distance_matrix_on_random_trees(seed):
-    from jaxskel import match
-
-    rng = np.random.default_rng(seed)
-    graph = random_tree(rng, int(rng.integers(5, 120)), 128)
-    geo = match.graph_geodesics(graph, max_end_nodes=64)
-    _check_end_structure(graph, geo, 64)
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_geodesics_equal_dijkstra_on_body_graphs(seed):
-    from jaxskel import match
-
-    rng = np.random.default_rng(100 + seed)
-    graph, _ = body_graph(adult_template(), rng, jitter=0.005, spurious=seed, extreme=bool(seed % 2))
-    n = int(np.sum(graph.mask))
-    np.testing.assert_allclose(np.asarray(match.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL)
-    _check_end_structure(graph, match.graph_geodesics(graph), 16)
-
-
-def test_too_many_end_nodes_keeps_the_longest_branches():
-    from jaxskel import match
-
-    # A star: 12 spokes of lengths 0.01 .. 0.12 m from a hub 0.5 m below the root.
-    positions, parent = [np.zeros(3), np.array([0, 0, -0.5])], [-1, 0]
-    for k in range(12):
-        direction = np.array([np.cos(k), np.sin(k), 0.0])
-        positions.append(positions[1] + 0.01 * (k + 1) * direction)
-        parent.append(1)
-    graph = pad(np.array(positions), np.array(parent), 32)
-    geo = match.graph_geodesics(graph, max_end_nodes=5)
-    assert int(geo.num_end_nodes) == 13 and int(geo.count) == 5
-    kept = np.asarray(geo.end_nodes)
-    assert kept[0] == 0  # the root is always kept
-    np.testing.assert_array_equal(np.sort(kept[1:]), np.arange(10, 14))  # the four longest spokes
-    np.testing.assert_allclose(np.asarray(geo.branch_length)[kept[1:]], 0.01 * (kept[1:] - 1), atol=GEODESIC_TOL)
-
-
-def test_invalid_graphs_are_flagged_not_raised():
-    from jaxskel import match
-
-    good = random_tree(np.random.default_rng(0), 10, 16)
-    assert bool(match.graph_geodesics(good).valid)
-    cycle = good._replace(parent=np.where(np.arange(16) == 1, 5, good.parent).astype(np.int32))
-    cycle = cycle._replace(parent=np.where(np.arange(16) == 5, 1, cycle.parent).astype(np.int32))
-    orphan = good._replace(parent=np.where(np.arange(16) == 4, -1, good.parent).astype(np.int32))
-    to_padding = good._replace(parent=np.where(np.arange(16) == 4, 12, good.parent).astype(np.int32))
-    for bad in (cycle, orphan, to_padding):
-        assert not bool(match.graph_geodesics(bad).valid)
-        labels = match.label_graph(bad, match.template_descriptors(adult_template()))
-        assert labels.status == "invalid_graph" and np.all(labels.nodes == -1)
+# ------------------------------------------------------------------------------------------------
+# Geodesics
 
 
 def test_bad_arguments_raise_input_errors():
-    from jaxskel import match
+    from jaxskel import dtw, geodesic, match, template_graph
     from jaxskel.errors import InputError
 
     graph = random_tree(np.random.default_rng(0), 10, 16)
     # Wrong types: the package's InputError, or the annotations' check first under the test hook.
     with pytest.raises((InputError, TypeError)):
-        match.label_graph((graph.positions, graph.parent), match.template_descriptors(adult_template()))
+        match.label_graph((graph.positions, graph.parent), template_graph.template_descriptors(adult_template()))
     with pytest.raises((InputError, TypeError)):
         match.label_graph(graph, "adult")
     with pytest.raises(InputError, match="graph"):
-        match.graph_geodesics(graph._replace(positions=np.zeros((16, 2), np.float32)))
+        geodesic.graph_geodesics(graph._replace(positions=np.zeros((16, 2), np.float32)))
     with pytest.raises(InputError, match="cost"):
         match.MatchOptions(cost="manhattan")
     with pytest.raises(InputError, match="max_end_nodes"):
@@ -372,206 +308,17 @@ def test_bad_arguments_raise_input_errors():
     with pytest.raises(InputError, match="gamma"):
         match.MatchOptions(gamma=0.0)
     with pytest.raises((InputError, TypeError)):
-        match.dtw_cost(np.zeros((2, 2)), np.zeros(3))
+        dtw.dtw_cost(np.zeros((2, 2)), np.zeros(3))
     with pytest.raises(InputError, match="a, b"):
-        match.dtw_cost(np.zeros(0), np.zeros(3))
+        dtw.dtw_cost(np.zeros(0), np.zeros(3))
 
 
 # ------------------------------------------------------------------------------------------------
 # Template graph
 
 
-def test_template_descriptors_follow_the_template_geodesics():
-    from jaxskel import match
-
-    template = adult_template()
-    geo = template.geodesic_distances()
-    ends = [JOINT_INDEX[j] for j in END_JOINTS]
-    td = match.template_descriptors(template, paths="bones")
-    np.testing.assert_allclose(np.asarray(td.distances), geo[np.ix_(ends, ends)], atol=1e-6)
-    order = np.asarray(td.order)
-    assert order[0] == 0 and set(order[1:3]) == {1, 2} and set(order[3:]) == {3, 4}  # head, hands, feet
-    np.testing.assert_allclose(np.asarray(td.rows), geo[np.ix_(ends, ends)][:, order], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(td.interior)[0], geo[JOINT_INDEX["Neck"], ends], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(td.interior)[1], geo[JOINT_INDEX["Pelvis"], ends], atol=1e-6)
-    shifted = match.template_descriptors(template, head_offset=0.1, foot_offset=0.05, paths="bones")
-    expected = geo[np.ix_(ends, ends)] + np.array([[0, .1, .1, .15, .15], [.1, 0, 0, .05, .05], [.1, 0, 0, .05, .05],
-                                                   [.15, .05, .05, 0, .1], [.15, .05, .05, .1, 0]])
-    np.testing.assert_allclose(np.asarray(shifted.distances), expected, atol=1e-6)
-
-
-def test_straight_template_paths_cross_the_torso_in_straight_lines():
-    """D' with ``paths="straight"`` (the default), written out from the rest pose: each limb's own
-    bones, plus the straight line between the two limbs' anchors (Head, shoulders, hips)."""
-    from jaxskel import match
-
-    template = adult_template()
-    p = {j: np.asarray(ADULT_REST[j], float) for j in JOINTS}
-    dist = lambda a, b: float(np.linalg.norm(p[a] - p[b]))  # noqa: E731
-    arm = {s: dist("Shoulder" + s, "Elbow" + s) + dist("Elbow" + s, "Hand" + s) for s in "LR"}
-    leg = {s: dist("Hip" + s, "Knee" + s) + dist("Knee" + s, "Foot" + s) for s in "LR"}
-    expected = {
-        ("Head", "HandL"): dist("Head", "ShoulderL") + arm["L"],
-        ("Head", "FootR"): dist("Head", "HipR") + leg["R"],
-        ("HandL", "HandR"): arm["L"] + dist("ShoulderL", "ShoulderR") + arm["R"],
-        ("HandL", "FootR"): arm["L"] + dist("ShoulderL", "HipR") + leg["R"],
-        ("FootL", "FootR"): leg["L"] + dist("HipL", "HipR") + leg["R"],
-    }
-    td = match.template_descriptors(template)
-    got = np.asarray(td.distances)
-    np.testing.assert_allclose(got, got.T, atol=1e-6)
-    assert np.all(np.diag(got) == 0)
-    for (a, b), want in expected.items():
-        np.testing.assert_allclose(got[END_JOINTS.index(a), END_JOINTS.index(b)], want, atol=1e-6)
-    # never longer than the bone paths (the torso is crossed straight), and the rows are re-sorted
-    assert np.all(got <= np.asarray(match.template_descriptors(template, paths="bones").distances) + 1e-6)
-    order = np.asarray(td.order)
-    np.testing.assert_allclose(np.asarray(td.rows), got[:, order], atol=1e-6)
-    assert np.all(np.diff(got[0, order]) >= 0)
-    from jaxskel.errors import InputError
-
-    with pytest.raises(InputError, match="paths"):
-        match.template_descriptors(template, paths="curved")
-
-
 # ------------------------------------------------------------------------------------------------
 # DTW
-
-
-COST_REFERENCES = {
-    "abs": lambda x, y: abs(x - y),
-    "squared": lambda x, y: (x - y) ** 2,
-    "relative": lambda x, y: abs(x - y) / max(x + y, 1e-6),
-    "huber": lambda x, y, d=0.05: (x - y) ** 2 / (2 * d) if abs(x - y) <= d else abs(x - y) - d / 2,
-}
-
-
-@pytest.mark.parametrize("cost", sorted(COST_REFERENCES))
-@pytest.mark.parametrize("seed", range(3))
-def test_dtw_equals_numpy_reference(cost, seed):
-    from jaxskel import match
-
-    rng = np.random.default_rng(seed)
-    for n, m in [(1, 1), (1, 5), (7, 5), (16, 5), (3, 11), (23, 17), (80, 70)]:
-        a, b = rng.uniform(0, 2.5, n), rng.uniform(0, 2.5, m)
-        a[rng.integers(0, n)] = 0.0  # a row of D holds its own zero
-        want = dtw_reference(a, b, COST_REFERENCES[cost])
-        got = float(match.dtw_cost(a, b, cost=cost))
-        np.testing.assert_allclose(got, want, rtol=DTW_RTOL, atol=DTW_ATOL)
-
-
-def test_dtw_reads_a_padded_prefix():
-    from jaxskel import match
-
-    rng = np.random.default_rng(7)
-    a, b = rng.uniform(0, 2, 16), rng.uniform(0, 2, 5)
-    for n in (1, 4, 9, 16):
-        padded = np.concatenate([a[:n], rng.uniform(-5, 5, 16 - n)])
-        np.testing.assert_allclose(float(match.dtw_cost(padded, b, a_len=n)), dtw_reference(a[:n], b), rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(match.dtw_cost(padded, b, a_len=n, b_len=3)), dtw_reference(a[:n], b[:3]), rtol=DTW_RTOL, atol=DTW_ATOL)
-    assert np.isinf(float(match.dtw_cost(a, b, a_len=0)))
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_dtw_equals_dtaidistance(seed):
-    """dtaidistance runs the same recurrence (no window, no psi relaxation, no penalty). Its
-    default inner distance is the squared difference and it returns the square root of W; with
-    ``inner_dist='euclidean'`` (for 1-D series: |a - b|) it returns W itself, the paper's cost."""
-    from dtaidistance import dtw
-
-    from jaxskel import match
-
-    rng = np.random.default_rng(seed)
-    for n, m in [(5, 5), (9, 5), (16, 5), (4, 13), (31, 22)]:
-        a, b = rng.uniform(0, 2.5, n), rng.uniform(0, 2.5, m)
-        np.testing.assert_allclose(float(match.dtw_cost(a, b, cost="abs")),
-                                   dtw.distance(a, b, inner_dist="euclidean"), rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(match.dtw_cost(a, b, cost="squared")),
-                                   dtw.distance(a, b) ** 2, rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(match.dtw_cost(a, b, cost="abs")),
-                                   dtw.distance_fast(a, b, inner_dist="euclidean"), rtol=DTW_RTOL, atol=DTW_ATOL)
-
-
-def test_user_costs_and_registry():
-    import jax.numpy as jnp
-
-    from jaxskel import match
-
-    rng = np.random.default_rng(3)
-    a, b = rng.uniform(0, 2, 9), rng.uniform(0, 2, 5)
-    two_args = lambda x, y: jnp.abs(x - y) ** 1.5  # noqa: E731
-    np.testing.assert_allclose(float(match.dtw_cost(a, b, cost=two_args)),
-                               dtw_reference(a, b, lambda x, y: abs(x - y) ** 1.5), rtol=DTW_RTOL, atol=DTW_ATOL)
-    three_args = lambda x, y, p: p * jnp.abs(x - y)  # noqa: E731
-    np.testing.assert_allclose(float(match.dtw_cost(a, b, cost=three_args, cost_param=3.0)),
-                               3.0 * dtw_reference(a, b), rtol=DTW_RTOL, atol=DTW_ATOL)
-    assert set(match.LOCAL_COSTS) >= {"abs", "squared", "relative", "huber"}
-    assert float(match.LOCAL_COSTS["relative"](jnp.float32(0), jnp.float32(0), 0.0)) == 0.0  # safe at 0
-
-
-def test_cost_matrix_is_eq4_row_by_row():
-    from jaxskel import match
-
-    rng = np.random.default_rng(4)
-    td = match.template_descriptors(adult_template())
-    end_matrix = rng.uniform(0, 2.5, (16, 16))
-    for count in (1, 5, 8, 16):
-        costs = np.asarray(match.cost_matrix(end_matrix, count, td, cost="huber", cost_param=0.1))
-        for i in range(count):
-            for j in range(5):
-                want = dtw_reference(end_matrix[i, :count], np.asarray(td.rows)[j], lambda x, y: COST_REFERENCES["huber"](x, y, 0.1))
-                np.testing.assert_allclose(costs[i, j], want, rtol=DTW_RTOL, atol=DTW_ATOL)
-        assert np.all(np.isinf(costs[count:]))
-
-
-def test_soft_dtw_tends_to_hard_dtw():
-    from jaxskel import match
-
-    rng = np.random.default_rng(5)
-    for n, m in [(5, 5), (16, 5), (12, 19)]:
-        a, b = rng.uniform(0, 2.5, n), rng.uniform(0, 2.5, m)
-        hard = float(match.dtw_cost(a, b))
-        for gamma in (0.1, 0.01, 1e-3, 1e-4):
-            soft = float(match.soft_dtw_cost(a, b, gamma))
-            assert hard - gamma * np.log(3) * (n + m) - DTW_ATOL <= soft <= hard + DTW_ATOL
-        np.testing.assert_allclose(float(match.soft_dtw_cost(a, b, 1e-4)), hard, atol=1e-4 * np.log(3) * (n + m) + DTW_ATOL)
-
-
-def test_soft_dtw_gradient_matches_finite_differences():
-    import jax
-    import jax.numpy as jnp
-
-    from jaxskel import match
-
-    rng = np.random.default_rng(6)
-    td = match.template_descriptors(adult_template())
-    count = 7
-    weights = jnp.asarray(rng.uniform(0.5, 1.5, (16, 5)), jnp.float32)
-    real = (np.arange(16) < count)[:, None]
-
-    def objective(end_matrix):
-        costs = match.cost_matrix(end_matrix, count, td, gamma=0.1)
-        return jnp.sum(jnp.where(real, costs, 0.0) * weights)
-
-    end_matrix = rng.uniform(0.2, 2.5, (16, 16)).astype(np.float32)
-    grad = np.asarray(jax.grad(objective)(jnp.asarray(end_matrix)))
-    assert np.all(np.isfinite(grad)) and np.all(grad[:, count:] == 0) and np.all(grad[count:] == 0)
-    for i, j in [(0, 0), (1, 3), (3, 1), (6, 6), (2, 5), (5, 0)]:
-        step = np.zeros_like(end_matrix)
-        step[i, j] = FD_STEP
-        fd = (float(objective(end_matrix + step)) - float(objective(end_matrix - step))) / (2 * FD_STEP)
-        np.testing.assert_allclose(grad[i, j], fd, atol=FD_TOL, rtol=FD_TOL)
-
-
-def test_gamma_and_cost_param_are_traced():
-    from jaxskel import match
-
-    td = match.template_descriptors(adult_template())
-    end_matrix = np.random.default_rng(0).uniform(0, 2, (16, 16))
-    match.cost_matrix(end_matrix, 6, td, gamma=0.1, cost="huber", cost_param=0.05)
-    before = match._cost_matrix_jit._cache_size()
-    match.cost_matrix(end_matrix, 9, td, gamma=0.02, cost="huber", cost_param=0.2)
-    assert match._cost_matrix_jit._cache_size() == before
 
 
 # ------------------------------------------------------------------------------------------------
@@ -593,7 +340,7 @@ def _check_labels(labels, graph, truth, check_interior=True):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_labels_posed_body_graphs(seed):
-    from jaxskel import match
+    from jaxskel import match, template_graph
 
     template = adult_template()
     rng = np.random.default_rng(200 + seed)
@@ -605,42 +352,7 @@ def test_labels_posed_body_graphs(seed):
     np.testing.assert_allclose(labels.positions(graph)[0], np.asarray(graph.positions)[0])
     assert labels.node("HandL") == truth["HandL"]
     # the plain template (no offsets) labels the end nodes too, thanks to the scale normalisation
-    assert _five(match.label_graph(graph, match.template_descriptors(template))) == {j: truth[j] for j in END_JOINTS}
-
-
-def test_choose_head_skips_a_root_that_is_no_head():
-    from jaxskel import match
-
-    nan = float("nan")
-    # another hypothesis must cost under 0.6 of the root's to win; told that the root is no head,
-    # the cheapest other wins outright, and the root only when no other exists
-    assert match.choose_head(np.array([1.0, 0.9, 0.95]), 0.6) == 0
-    assert match.choose_head(np.array([1.0, 0.5, 0.55]), 0.6) == 1
-    assert match.choose_head(np.array([1.0, 0.9, 0.95]), 0.6, root_is_head=False) == 1
-    assert match.choose_head(np.array([1.0, nan, 2.0]), 0.6, root_is_head=False) == 2
-    assert match.choose_head(np.array([1.0, nan, nan]), 0.6, root_is_head=False) == 0
-    assert match.choose_head(np.array([1.0]), 0.6, root_is_head=False) == 0
-
-
-def test_a_thin_root_hands_the_head_to_another_hypothesis():
-    """On a posed body graph rooted at the head, the root keeps the head unless the root's fill
-    (ScoopResult.root_fill) says it is no head: then the cheapest other hypothesis wins."""
-    from jaxskel import match
-
-    template = adult_template()
-    graph, truth = body_graph(template, np.random.default_rng(7), jitter=0.003)
-    td = match.template_descriptors(template)
-    for fill in (None, float("nan"), 0.31):
-        labels = match.label_graph(graph, td, root_fill=fill)
-        assert labels.hypothesis == 0 and labels.node("Head") == truth["Head"]
-    thin = match.label_graph(graph, td, root_fill=0.05)
-    assert thin.hypothesis == 1 + int(np.nanargmin(thin.head_costs[1:])) and thin.node("Head") != truth["Head"]
-    off = match.label_graph(graph, td, match.MatchOptions(min_head_fill=None), root_fill=0.05)
-    assert off.hypothesis == 0
-    from jaxskel.errors import InputError
-
-    with pytest.raises(InputError, match="min_head_fill"):
-        match.MatchOptions(min_head_fill=1.5)
+    assert _five(match.label_graph(graph, template_graph.template_descriptors(template))) == {j: truth[j] for j in END_JOINTS}
 
 
 def test_soft_dtw_labels_with_negative_costs():
@@ -677,10 +389,10 @@ def _labelled(graph, td, options=None):
 @settings(max_examples=12, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10**6))
 def test_labelling_is_invariant_to_node_order(seed):
-    from jaxskel import match
+    from jaxskel import template_graph
 
     template = adult_template()
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     rng = np.random.default_rng(seed)
     graph, truth = body_graph(template, rng, jitter=0.003, spurious=int(rng.integers(0, 3)))
     n = int(np.sum(graph.mask))
@@ -704,10 +416,10 @@ def _random_rotation(rng):
 @settings(max_examples=12, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10**6))
 def test_labelling_is_invariant_to_rotation_and_translation(seed):
-    from jaxskel import match
+    from jaxskel import template_graph
 
     template = adult_template()
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     rng = np.random.default_rng(seed)
     graph, truth = body_graph(template, rng, jitter=0.003, extreme=True)
     base = _labelled(graph, td)
@@ -730,10 +442,10 @@ def test_labelling_is_invariant_to_spurious_branches(seed, count):
     Not every such graph keeps its labels: three spurs on one leg can outbid the foot (measured: 1 of
     400 graphs); the examples are derandomized so that the test is repeatable.
     """
-    from jaxskel import match
+    from jaxskel import template_graph
 
     template = adult_template()
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     rng = np.random.default_rng(seed)
     graph, truth = body_graph(template, rng, jitter=0.003)
     base = _labelled(graph, td)
@@ -762,10 +474,10 @@ def _drop_limb(template, rng, limb):
 def test_too_few_end_nodes_labels_what_is_there(limb):
     """An arm held against the body leaves four end nodes: each gets its joint, the other hand is
     -1, and the single-hand left/right rule (compared with the neck) gives the right side."""
-    from jaxskel import match
+    from jaxskel import match, template_graph
 
     template = adult_template()
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     for seed in range(4):
         positions, parent, _, truth, _ = _drop_limb(template, np.random.default_rng(300 + seed), limb)
         labels = match.label_graph(pad(positions, parent), td)
@@ -773,94 +485,18 @@ def test_too_few_end_nodes_labels_what_is_there(limb):
         assert _five(labels) == truth
 
 
-def test_a_stub_in_place_of_a_limb_is_rejected():
-    from jaxskel import match
-
-    template = adult_template()
-    td = match.template_descriptors(template)
-    rng = np.random.default_rng(9)
-    positions, parent, node_of, truth, points = _drop_limb(template, rng, "HandL")
-    # a 12 cm stub where the left arm would leave the torso
-    positions, parent = list(positions), list(parent)
-    shoulder = points["Neck"] + 0.7 * (points["ShoulderL"] - points["Neck"])
-    anchor = int(np.argmin(np.linalg.norm(np.array(positions) - shoulder, axis=1)))
-    for k in range(1, 5):
-        positions.append(positions[anchor] + np.array([0, 0, -0.03 * k]))
-        parent.append(anchor if k == 1 else len(positions) - 2)
-    graph = pad(np.array(positions), np.array(parent))
-    labels = match.label_graph(graph, td)
-    assert labels.status == "rejected"
-    assert _five(labels) == truth
-    assert len(positions) - 1 in set(labels.spurious)
-    loose = match.label_graph(graph, td, match.MatchOptions(reject_depth=None, reject_ratio=None))
-    assert loose.status == "ok" and loose.node("HandL") == len(positions) - 1
-
-
-@pytest.mark.parametrize("arm_axis", ["hips", "feet"])
-def test_left_right_whichever_way_the_body_faces(arm_axis):
-    """Mirror-image errors only: without the rule the sides are the Hungarian's arbitrary choice."""
-    from jaxskel import match
-
-    template = adult_template()
-    td = match.template_descriptors(template)
-    rng = np.random.default_rng(11)
-    swaps = 0
-    for _ in range(20):
-        graph, truth = body_graph(template, rng, jitter=0.003, extreme=True)
-        labels = match.label_graph(graph, td, match.MatchOptions(arm_axis=arm_axis))
-        _check_labels(labels, graph, truth, check_interior=False)
-        assert labels.swapped == tuple(bool(m < 0) for m in labels.side_margins)
-        swaps += any(labels.swapped)
-        unsided = match.label_graph(graph, td, match.MatchOptions(left_right=False))
-        got = _five(unsided)
-        assert {got["HandL"], got["HandR"]} == {truth["HandL"], truth["HandR"]}
-        assert {got["FootL"], got["FootR"]} == {truth["FootL"], truth["FootR"]}
-    assert swaps > 0  # the rule had something to correct
-
-
-def test_left_axis_is_the_bodys_left():
-    """``Labels.left_axis``, from the legs' hinges, points to the subject's left (the hip joints'
-    horizontal axis) whatever the facing, within 45 degrees; without the rule it is zero."""
-    from jaxskel import match
-
-    template = adult_template()
-    td = match.template_descriptors(template)
-    rng = np.random.default_rng(12)
-    for _ in range(12):
-        points = random_pose(template, rng)
-        positions, parent, _ = sample_tree(points, BODY_EDGES, "HeadTop", jitter=0.003, rng=rng)
-        graph = pad(positions, parent)
-        labels = match.label_graph(graph, td)
-        hips = (np.asarray(points["HipL"]) - np.asarray(points["HipR"]))[:2]
-        axis = labels.left_axis[:2]
-        assert abs(np.linalg.norm(labels.left_axis) - 1.0) < 1e-5
-        assert axis @ hips / (np.linalg.norm(axis) * np.linalg.norm(hips)) > np.cos(np.pi / 4)
-    np.testing.assert_array_equal(match.label_graph(graph, td, match.MatchOptions(left_right=False)).left_axis, 0.0)
-
-
-def test_head_found_by_the_hungarian_when_asked():
-    from jaxskel import match
-
-    template = adult_template()
-    graph, truth = body_graph(template, np.random.default_rng(12), jitter=0.0)
-    options = match.MatchOptions(head_is_root=False, normalize_scale=False, reject_ratio=None, reject_depth=None)
-    labels = match.label_graph(graph, model_template_descriptors(template), options)
-    _check_labels(labels, graph, truth)
-    assert labels.scale == 1.0
-
-
 def test_one_compilation_for_a_sequence():
-    from jaxskel import match
+    from jaxskel import assign, match, sides, template_graph
 
     template = adult_template()
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     rng = np.random.default_rng(13)
     match.label_graph(body_graph(template, rng)[0], td)
-    sizes = (match._stage_one_jit._cache_size(), match._stage_three_packed_jit._cache_size())
+    sizes = (assign.head_hypotheses._cache_size(), sides._sides_jit._cache_size())
     for k in range(3):
         graph, _ = body_graph(template, rng, spurious=k)
         match.label_graph(graph, td, match.MatchOptions(cost_param=0.01 * (k + 1), reject_ratio=0.5 + k))
-    assert (match._stage_one_jit._cache_size(), match._stage_three_packed_jit._cache_size()) == sizes
+    assert (assign.head_hypotheses._cache_size(), sides._sides_jit._cache_size()) == sizes
 
 
 # ------------------------------------------------------------------------------------------------
@@ -872,8 +508,8 @@ def _scooped_body(pose, yaw_deg):
     tips). The painter puts the subject's left at +x and the toes at +y, a mirror image in a z-up
     right-handed world; the volume is mirrored in x here so that the body is anatomically right."""
     from jaxskel.bench import scoop as bench
-    from jaxskel.prune import prune_graph
     from jaxskel.grid import GridSpec
+    from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
 
     grid = GridSpec()
@@ -890,13 +526,13 @@ SCOOPED_TIP_TOL = 0.05
 
 @pytest.mark.parametrize("pose,yaw", [("t", 45.0), ("walk", 0.0), ("walk", 200.0)])
 def test_scooped_bodies_geodesics_and_labels(pose, yaw):
-    from jaxskel import match
+    from jaxskel import geodesic, match, template_graph
 
     graph, landmarks = _scooped_body(pose, yaw)
     n = int(np.sum(graph.mask))
-    np.testing.assert_allclose(np.asarray(match.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL)
-    _check_end_structure(graph, match.graph_geodesics(graph), 16)
-    labels = match.label_graph(graph, match.template_descriptors(adult_template()))
+    np.testing.assert_allclose(np.asarray(geodesic.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL)
+    _check_end_structure(graph, geodesic.graph_geodesics(graph), 16)
+    labels = match.label_graph(graph, template_graph.template_descriptors(adult_template()))
     assert labels.status == "ok"
     found = labels.positions(graph)
     for k, joint in enumerate(END_JOINTS):
@@ -910,12 +546,12 @@ def test_scooped_body_with_a_hand_on_the_hip():
     default reach test (50 %: on real scooped hulls a hand's distance from the head ranges from 0.6
     to 1.8 times the template's) labels it HandR, and a strict one (10 %, bone paths) rejects it.
     The other four end joints keep their places and sides either way."""
-    from jaxskel import match
+    from jaxskel import match, template_graph
 
     graph, landmarks = _scooped_body("loop", 45.0)
     template = adult_template()
-    loose = match.label_graph(graph, match.template_descriptors(template))
-    strict = match.label_graph(graph, match.template_descriptors(template, paths="bones"),
+    loose = match.label_graph(graph, template_graph.template_descriptors(template))
+    strict = match.label_graph(graph, template_graph.template_descriptors(template, paths="bones"),
                                match.MatchOptions(reject_depth=0.1))
     assert loose.status == "ok" and loose.node("HandR") >= 0 and loose.spurious.size == 0
     assert strict.status == "rejected" and strict.node("HandR") == -1
@@ -950,11 +586,11 @@ def cmu_graph(skeleton, points: dict, rng, jitter=0.005, spurious=0):
 @pytest.mark.data
 def test_labels_graphs_of_cmu_poses(cmu_dir):
     """Every 40th frame of 13_29 (jumping jacks, twists, bending, squats), noisy graphs."""
-    from jaxskel import match, mocap, skeleton
+    from jaxskel import match, mocap, skeleton, template_graph
 
     skel, motion = mocap.load_cmu_trial(cmu_dir, "13_29")
     positions, names = mocap.forward_kinematics(skel, motion)
-    td = match.template_descriptors(skeleton.template_from_asf(skel))
+    td = template_graph.template_descriptors(skeleton.template_from_asf(skel))
     rng = np.random.default_rng(14)
     frames = range(0, positions.shape[0], 40)
     correct = 0
@@ -1012,13 +648,13 @@ def _nearest_end_nodes(graph, truth):
 
 @pytest.mark.data
 def test_scooped_cmu_frames_geodesics_equal_dijkstra(scooped_cmu):
-    from jaxskel import match
+    from jaxskel import geodesic
 
     for _, _, padded, _ in scooped_cmu[0]:
         n = int(np.sum(padded.mask))
-        np.testing.assert_allclose(np.asarray(match.geodesic_matrix(padded))[:n, :n], dijkstra_matrix(padded),
+        np.testing.assert_allclose(np.asarray(geodesic.geodesic_matrix(padded))[:n, :n], dijkstra_matrix(padded),
                                    atol=GEODESIC_TOL)
-        _check_end_structure(padded, match.graph_geodesics(padded), 16)
+        _check_end_structure(padded, geodesic.graph_geodesics(padded), 16)
 
 
 @pytest.mark.data
@@ -1026,10 +662,10 @@ def test_scooped_cmu_frames_are_labelled_with_their_sides(scooped_cmu):
     """Each frame's graph has an end node within 10 cm of head, hands and feet; the defaults give
     each joint that node, sides included. On the raised-hands frame the root is a hand and the head
     is found by another hypothesis; on the twist the arms had to be swapped."""
-    from jaxskel import match
+    from jaxskel import match, template_graph
 
     frames, template = scooped_cmu
-    td = match.template_descriptors(template)
+    td = template_graph.template_descriptors(template)
     for f, graph, padded, truth in frames:
         nearest, distance = _nearest_end_nodes(graph, truth)
         assert np.all(distance < LABEL_TOL), (f, distance)
@@ -1055,10 +691,10 @@ def test_scooped_cmu_frames_are_labelled_with_their_sides(scooped_cmu):
 def test_scooped_cmu_frames_under_the_papers_options(scooped_cmu):
     """PAPER_OPTIONS with the bone-path template, on the same graphs: the feet are found and no
     match is rejected, but with the arms raised the root (a hand) is taken for the head."""
-    from jaxskel import match
+    from jaxskel import match, template_graph
 
     frames, template = scooped_cmu
-    td = match.template_descriptors(template, paths="bones")
+    td = template_graph.template_descriptors(template, paths="bones")
     for f, graph, padded, truth in frames:
         nearest, _ = _nearest_end_nodes(graph, truth)
         labels = match.label_graph(padded, td, match.PAPER_OPTIONS)
@@ -1075,13 +711,13 @@ def test_straight_template_paths_fit_scooped_graphs_better(scooped_cmu):
     on average (by 11 cm on these frames) and the straight-torso D' is not (hands held against the
     body shorten hand-hand and hand-foot paths beyond any template; raised arms leave the trunk at
     the top of the shoulder and lengthen head-hand: one frame here)."""
-    from jaxskel import match
+    from jaxskel import template_graph
 
     frames, template = scooped_cmu
     pairs = [(0, 1), (0, 2), (0, 3), (0, 4), (3, 4)]
     signed, absolute = {}, {}
     for paths in ("straight", "bones"):
-        d_template = np.asarray(match.template_descriptors(template, paths=paths).distances, np.float64)
+        d_template = np.asarray(template_graph.template_descriptors(template, paths=paths).distances, np.float64)
         errors = []
         for _, graph, padded, truth in frames:
             nearest, _ = _nearest_end_nodes(graph, truth)

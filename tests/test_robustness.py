@@ -25,7 +25,7 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from jaxskel import body, builtin, carve, fit, fit_init, match, mocap, pipeline, render, skeleton
+from jaxskel import body, builtin, carve, fit, fit_init, match, mocap, pipeline, render, skeleton, template_graph
 from jaxskel.camera import Rig, look_at_camera, ring_rig
 from jaxskel.graph import PaddedGraph
 from jaxskel.grid import GridSpec
@@ -574,7 +574,7 @@ def _check_bijection(graph, labels):
 
 @pytest.fixture(scope="module")
 def adult_descriptors():
-    return match.template_descriptors(skeleton.template_from_asf(builtin.builtin_skeleton()))
+    return template_graph.template_descriptors(skeleton.template_from_asf(builtin.builtin_skeleton()))
 
 
 @settings(max_examples=25, deadline=None, derandomize=True)

@@ -163,7 +163,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
     ``init``, ``labelled``, ``mask``, ``left_axis``, ``shoulder_axis``, mocap ``truth``), for frames
     labelled ``ok``."""
-    from jaxskel import datasets, match, mocap, pipeline, skeleton
+    from jaxskel import datasets, match, mocap, pipeline, skeleton, template_graph
     from jaxskel.bench import scoop as bench_scoop
     from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
@@ -174,7 +174,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
         skel, motion = mocap.load_cmu_trial(datasets.cmu_dir(), seq)
         positions, names = mocap.forward_kinematics(skel, motion)
         template = skeleton.template_from_asf(skel)
-        descriptors = match.template_descriptors(template)
+        descriptors = template_graph.template_descriptors(template)
         truth = skeleton.cmu_joints(positions, names)
         for f in np.linspace(0, len(positions) - 1, n_per_sequence + 2)[1:-1].astype(int):
             occupancy, grid = bench_scoop.carved_frame(positions[f], names)

@@ -15,7 +15,7 @@ after compilation, one call at a time, and reported as medians.
 - ``stage_*_us``: the default's parts (jitted geodesics + C; one SciPy Hungarian; jitted left/right
   + eq. 6; ``stage_rescaled_us``: the jitted resized C needed when a hypothesis other than the
   root wins);
-- ``dtw_jax_us``: one call of :func:`jaxskel.match.dtw_cost` (a row of D against a template row,
+- ``dtw_jax_us``: one call of :func:`jaxskel.dtw.dtw_cost` (a row of D against a template row,
   jitted, dispatch included); ``dtw_in_c_matrix_us``: one DTW's share of the vectorised C;
 - ``dtw_numpy_us``: the same DTW as a plain NumPy/Python double loop;
 - ``dtw_dtaidistance_us``: the same DTW in dtaidistance's C library (``distance_fast``,
@@ -79,7 +79,7 @@ def _cmu_graphs():
     per Table 1 sequence."""
     import dataclasses
 
-    from jaxskel import datasets, match, mocap, pipeline, scoop, skeleton
+    from jaxskel import datasets, mocap, pipeline, scoop, skeleton, template_graph
     from jaxskel.bench import scoop as bench_scoop
     from jaxskel.prune import prune_graph
 
@@ -88,7 +88,7 @@ def _cmu_graphs():
     for name, occupancy, grid in bench_scoop.cmu_hulls(1):
         skel, _ = mocap.load_cmu_trial(datasets.cmu_dir(), name.split("@")[0])
         graph = prune_graph(scoop.scoop_skeleton(occupancy, grid, options.scoop).graph, **dataclasses.asdict(options.prune))
-        td = match.template_descriptors(skeleton.template_from_asf(skel))
+        td = template_graph.template_descriptors(skeleton.template_from_asf(skel))
         # Padded as the pipeline pads it: to the smallest of its sizes that holds the graph.
         out.append((name, graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes)), td))
     return out
@@ -112,13 +112,13 @@ def _median_us_cycled(fns: dict, inputs: list, repeats: int) -> dict:
 
 def _inputs(source: str) -> list:
     """(name, padded graph, template descriptors) of the frames to label."""
-    from jaxskel import match
+    from jaxskel import template_graph
 
     if source == "synthetic":
         helpers = _test_helpers()
         template = helpers.adult_template()
         graph, _ = helpers.body_graph(template, np.random.default_rng(0), jitter=0.005, spurious=2)
-        return [("synthetic", graph, match.template_descriptors(template))]
+        return [("synthetic", graph, template_graph.template_descriptors(template))]
     if source == "cmu":
         return _cmu_graphs()
     raise ValueError(f"run: source must be 'synthetic' or 'cmu', got {source!r}")
@@ -128,31 +128,33 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
     """(median microseconds of the default labelling's parts as label_graph runs them, on one frame; its geodesics)."""
     import jax
 
-    from jaxskel import match
+    from jaxskel.assign import head_hypotheses, hungarian, resized_costs
+    from jaxskel.dtw import _cost_matrix_jit
+    from jaxskel.sides import interior_and_sides
 
     param = float(options.cost_param)
 
     def stage_one():
-        return match._stage_one_jit(graph, td, options.max_end_nodes, options.root_always_end,
-                                    options.normalize_scale, options.cost, param, None, options.head_candidates)
+        return head_hypotheses(graph, td, options.max_end_nodes, options.head_candidates, options.root_always_end,
+                               options.normalize_scale, options.scale_bounds, options.cost, param, None)
 
-    geo, _, packed = stage_one()
+    geo, _, found = stage_one()
     count = int(geo.count)
-    costs = np.asarray(packed[: options.max_end_nodes * 5], np.float64).reshape(-1, 5)[:count]
-    costs = np.where(costs < 0, np.inf, costs)
+    costs = np.asarray(found.costs[0], np.float64)[:count]
     matrix = np.asarray(geo.end_matrix, np.float32)
-    assign = np.asarray(match._hungarian(costs, count, 0)[0], np.int32)
-    c_matrix = match._cost_matrix_jit
+    assign = np.asarray(hungarian(costs, count, 0)[0], np.int32)
+    c_matrix = _cost_matrix_jit
     c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)
     c_us = _median_us(lambda: jax.block_until_ready(c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)),
                       repeats)
     return {
         "stage_geodesics_and_C_us": _median_us(lambda: jax.block_until_ready(stage_one()), repeats),
-        "stage_hungarian_us": _median_us(lambda: match._hungarian(costs, count, 0), repeats),
-        "stage_rescaled_us": _median_us(lambda: jax.block_until_ready(match._rescaled_jit(
+        "stage_hungarian_us": _median_us(lambda: hungarian(costs, count, 0), repeats),
+        "stage_rescaled_us": _median_us(lambda: jax.block_until_ready(resized_costs(
             matrix, np.int32(count), td.rows, np.float32(1.05), options.cost, param, None)), repeats),
-        "stage_sides_and_interior_us": _median_us(lambda: jax.block_until_ready(match._stage_three_packed_jit(
-            graph, geo, td, np.float32(1.0), assign, options.left_right, options.arm_axis, options.arm_anchor)), repeats),
+        "stage_sides_and_interior_us": _median_us(lambda: jax.block_until_ready(interior_and_sides(
+            graph, geo, td, assign, options.left_right, options.arm_axis, options.arm_anchor, scale=np.float32(1.0))),
+            repeats),
         "cost_matrix_us": c_us,
         "dtw_in_c_matrix_us": c_us / (options.max_end_nodes * 5),
     }, geo
@@ -164,19 +166,19 @@ def _dtw_us(geo, td, repeats: int) -> dict:
     import jax.numpy as jnp
     from dtaidistance import dtw as dtai
 
-    from jaxskel import match
+    from jaxskel import dtw
 
     count = int(geo.count)
     a = np.asarray(geo.end_matrix, np.float64)[1, :count].copy()
     b = np.asarray(td.rows, np.float64)[1].copy()
     a32, b32 = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
-    match.dtw_cost(a32, b32)
+    dtw.dtw_cost(a32, b32)
     return {
-        "dtw_jax_us": _median_us(lambda: match.dtw_cost(a32, b32).block_until_ready(), repeats),
+        "dtw_jax_us": _median_us(lambda: dtw.dtw_cost(a32, b32).block_until_ready(), repeats),
         "dtw_numpy_us": _median_us(lambda: _dtw_numpy(a, b), repeats),
         "dtw_dtaidistance_us": _median_us(lambda: dtai.distance_fast(a, b, inner_dist="euclidean"), repeats),
         "dtw_lengths": [int(a.size), int(b.size)],
-        "dtw_results_agree": bool(abs(float(match.dtw_cost(a32, b32)) - _dtw_numpy(a, b)) < 1e-4),
+        "dtw_results_agree": bool(abs(float(dtw.dtw_cost(a32, b32)) - _dtw_numpy(a, b)) < 1e-4),
     }
 
 
