@@ -86,3 +86,37 @@ def test_head_found_by_the_hungarian_when_asked():
     labels = match.label_graph(graph, model_template_descriptors(template), options)
     _check_labels(labels, graph, truth)
     assert labels.scale == 1.0
+
+
+def test_root_fill_rule_and_its_exceptions():
+    """The root is no head only when the fill is known, below the share, and all five end nodes are there."""
+    from jaxskel import assign
+
+    assert not assign.root_may_be_head(0.05, 0.15, 5)
+    assert assign.root_may_be_head(0.30, 0.15, 5)
+    assert assign.root_may_be_head(0.05, None, 5)  # the rule off
+    assert assign.root_may_be_head(None, 0.15, 5) and assign.root_may_be_head(float("nan"), 0.15, 5)  # unknown
+    assert assign.root_may_be_head(0.05, 0.15, 4)  # an end node missing: the root keeps the head
+
+
+def test_scale_bounds_clip_the_template_scale():
+    """``MatchOptions.scale_bounds`` limits the scale of ``normalize_scale``; (1, 1) is no resizing."""
+    from jaxskel import match, template_graph
+    from jaxskel.errors import InputError
+
+    template = adult_template()
+    td = template_graph.template_descriptors(template)
+    graph, truth = body_graph(template, np.random.default_rng(4), jitter=0.005)
+    free = match.label_graph(graph, td, match.MatchOptions(scale_bounds=(0.1, 10.0)))
+    fixed = match.label_graph(graph, td, match.MatchOptions(scale_bounds=(1.0, 1.0)))
+    raw = match.label_graph(graph, td, match.MatchOptions(normalize_scale=False))
+    assert fixed.scale == 1.0 and free.scale != 1.0
+    np.testing.assert_array_equal(fixed.cost_matrix, raw.cost_matrix)
+    tight = match.label_graph(graph, td, match.MatchOptions(scale_bounds=(0.9, min(free.scale, 1.0) * 0.99 + 0.001)))
+    assert tight.scale <= min(free.scale, 1.0) * 0.99 + 0.001 + 1e-7
+    for bad in ((1.2, 0.8), (0.0, 1.0)):
+        with pytest.raises(InputError, match="scale_bounds"):
+            match.MatchOptions(scale_bounds=bad)
+    for bad in ((1.0,), "wide"):  # the runtime type check, or MatchOptions' own
+        with pytest.raises((InputError, TypeError)):
+            match.MatchOptions(scale_bounds=bad)

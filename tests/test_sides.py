@@ -13,6 +13,7 @@ from test_match import (
     _five,
     adult_template,
     body_graph,
+    model_template_descriptors,
     pad,
     random_pose,
     sample_tree,
@@ -59,3 +60,36 @@ def test_left_axis_is_the_bodys_left():
         assert abs(np.linalg.norm(labels.left_axis) - 1.0) < 1e-5
         assert axis @ hips / (np.linalg.norm(axis) * np.linalg.norm(hips)) > np.cos(np.pi / 4)
     np.testing.assert_array_equal(match.label_graph(graph, td, match.MatchOptions(left_right=False)).left_axis, 0.0)
+
+
+def test_interior_nodes_without_the_path_restriction():
+    """``interior_on_paths=False`` takes eq. 6's argmin over every node, as the paper does: on a
+    clean body graph the neck and pelvis are on the trunk either way, and the end-node labels are
+    the same."""
+    from jaxskel import match
+
+    template = adult_template()
+    td = model_template_descriptors(template)
+    for seed in range(3):
+        graph, truth = body_graph(template, np.random.default_rng(200 + seed), jitter=0.003)
+        on = match.label_graph(graph, td)
+        off = match.label_graph(graph, td, match.MatchOptions(interior_on_paths=False))
+        np.testing.assert_array_equal(on.nodes[:5], off.nodes[:5])
+        _check_labels(off, graph, truth)
+
+
+def test_interior_and_sides_returns_its_typed_result():
+    from jaxskel import geodesic, sides
+
+    template = adult_template()
+    td = model_template_descriptors(template)
+    graph, truth = body_graph(template, np.random.default_rng(200), jitter=0.0)
+    geo = geodesic.graph_geodesics(graph, max_end_nodes=12)
+    slots = {int(n): s for s, n in enumerate(np.asarray(geo.end_nodes)) if n >= 0}
+    # the truth's end nodes, with the arms and legs given the wrong sides
+    assign = np.array([slots[truth[j]] for j in ("Head", "HandR", "HandL", "FootR", "FootL")], np.int32)
+    result = sides.interior_and_sides(graph, geo, td, assign)
+    assert isinstance(result, sides.SideLabels)
+    assert np.asarray(result.swaps).tolist() == [True, True]
+    assert [int(n) for n in np.asarray(result.nodes)[:5]] == [truth[j] for j in ("Head", "HandL", "HandR", "FootL", "FootR")]
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(result.left_axis)), 1.0, atol=1e-5)
