@@ -460,7 +460,7 @@ def run_batch(config: ExperimentConfig, out: Path, workers: int | None = None, s
 def _progress_bar(config: ExperimentConfig, total: int, reused: int):
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=reused, unit="frame", desc=config.name, smoothing=0.05)
+    return tqdm(total=total, initial=reused, unit="frame", desc=config.name)
 
 
 def _run_chunks(config, out: Path, todo: list[Chunk], evaluated, done, workers, scheduler, on_chunk, bar) -> None:
