@@ -120,8 +120,7 @@ def test_labels_and_fit_do_not_depend_on_the_padded_size(walk):
     labels = [match.label_graph(g, estimator.descriptors, estimator.options.match) for g in (small, full)]
     np.testing.assert_array_equal(labels[0].nodes, labels[1].nodes)
     assert labels[0].status == labels[1].status == "ok"
-    grid = staged.carved.grid
-    joints = [estimator._fit(staged.graph, g, lab, grid)[0] for g, lab in zip((small, full), labels)]
+    joints = [estimator._fit(staged, staged.graph, g, lab)[0] for g, lab in zip((small, full), labels)]
     np.testing.assert_allclose(joints[0], joints[1], atol=1e-4)
 
 

@@ -154,10 +154,10 @@ def test_chest_axis_off_gives_no_axis(walk):
     ({"radius": 0.0}, "ChestParams.radius"),
     ({"min_voxels": 2}, "ChestParams.min_voxels"),
     ({"min_elongation": 0.5}, "ChestParams.min_elongation"),
-    ({"enabled": 1}, "ChestParams.enabled"),
+    ({"enabled": 1}, "enabled"),
 ])
 def test_chest_params_name_a_bad_value(bad, match):
-    with pytest.raises(InputError, match=match):
+    with pytest.raises((InputError, TypeCheckError), match=match):
         rules.ChestParams(**bad)
 
 
