@@ -39,7 +39,7 @@ def _hypotheses(geo: Geodesics, head_candidates: int):
     end-node slots (the root and the end nodes nearest it along the graph), the slots in ascending
     distance to it, and ``D`` of eq. 1 with its rows and columns in that order: (K, N), (K, N, N).
 
-    Hypothesis 0 is the root with the order of :func:`graph_geodesics` (ascending depth), so one
+    Hypothesis 0 is the root with the order of :func:`jaxskel.geodesic.graph_geodesics` (ascending depth), so one
     candidate is exactly the paper's sort. Padding slots stay last.
     """
     n = geo.end_matrix.shape[0]
@@ -51,9 +51,10 @@ def _hypotheses(geo: Geodesics, head_candidates: int):
     matrices = geo.end_matrix[order[:, :, None], order[:, None, :]]  # (K, N, N)
     return order, matrices
 
+
 class HeadHypotheses(NamedTuple):
-    """Eqs. 1-4 for each head hypothesis: what the host's assignment reads (a pytree; fetch it with one
-    ``jax.device_get``). ``K`` hypotheses, ``N`` end-node slots.
+    """Eqs. 1-4 for each head hypothesis: what the host's assignment reads (a pytree of device
+    arrays, fetched to the host in one call). ``K`` hypotheses, ``N`` end-node slots.
 
     ``costs`` (K, N, 5): C of eq. 4 per hypothesis, raw template lengths, rows in slot order (row
     ``s`` is end node ``end_nodes[s]`` whatever the hypothesis), ``inf`` past ``count`` and wherever
@@ -84,6 +85,8 @@ class HeadHypotheses(NamedTuple):
 
 @functools.partial(jax.jit, static_argnames=("max_end_nodes", "head_candidates", "root_always_end", "normalize_scale",
                                              "cost"))
+
+
 def head_hypotheses(
     graph: PaddedGraph,
     template: TemplateDescriptors,
@@ -153,8 +156,8 @@ def head_hypotheses(
 
 
 class ResizedCosts(NamedTuple):
-    """C and the rejection scale for a resized template (:func:`resized_costs`; fetch with one
-    ``jax.device_get``). ``costs`` (N, 5): rows in the order of the matrix given, ``inf`` past
+    """C and the rejection scale for a resized template (:func:`resized_costs`; a pytree of device
+    arrays). ``costs`` (N, 5): rows in the order of the matrix given, ``inf`` past
     ``count`` and wherever not finite; ``null_costs`` (5,)."""
 
     costs: Float[Array, "N 5"]
@@ -187,6 +190,7 @@ def resized_costs(
     costs = dtw.cost_matrices(jnp.asarray(matrix, jnp.float32)[None], count, rows[None], cost, cost_param, gamma)[0]
     return ResizedCosts(jnp.where(jnp.isfinite(costs), costs, jnp.inf), dtw.null_costs(rows, cost, cost_param))
 
+
 def hungarian(costs: np.ndarray, count: int, head_row: int | None) -> tuple[np.ndarray, float]:
     """Eq. 4's assignment of the first ``count`` rows to the END_JOINTS (``head_row``, if given, is the
     Head's); returns the row per joint (-1 where none) and the summed cost of the matches."""
@@ -209,7 +213,7 @@ def hungarian(costs: np.ndarray, count: int, head_row: int | None) -> tuple[np.n
         block = costs[rows_free, first_col:]
         finite = np.isfinite(block)
         if not finite.all():
-            block = np.where(finite, block, 1e30)
+            block = np.where(finite, block, 1e30)  # SciPy needs finite costs: 1e30 stands for inf
         rows, cols = linear_sum_assignment(block)
         for r, c in zip(rows.tolist(), cols.tolist()):
             assign[c + first_col] = rows_free[r]
@@ -295,6 +299,7 @@ def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None, root
         if totals[k] < ratio * totals[0] and totals[k] < totals[best]:
             best = k
     return best
+
 
 def assign_hypotheses(costs: Float[np.ndarray, "K n 5"], count: int, head_is_root: bool
                       ) -> tuple[list[Int[np.ndarray, "5"]], Float[np.ndarray, "K"]]:

@@ -280,16 +280,14 @@ def label_graph(
         :class:`Labels`.
     """
     template = _checked(graph, template, options)
-    geodesics, device_graph, found = _hypotheses(graph, template, options)
+    geodesics, device_graph, found = _hypotheses(graph, template, options)  # eqs. 1-4, every head hypothesis
     if not found.valid:
         return _invalid_graph(found)
-    choice = _choose_head(found, options, root_fill)
+    choice = _choose_head(found, options, root_fill)  # eq. 4 per hypothesis, then the head
     if options.normalize_scale and int(found.count):
         choice = _resize_and_assign(choice, found, template, options)
     rejected = _reject(choice, found, options)
-    sides = _fetch(interior_and_sides(
-        device_graph, geodesics, template, choice.assign.astype(np.int32), options.left_right, options.arm_axis,
-        options.arm_anchor, options.interior_hands, options.interior_on_paths, np.float32(choice.scale)))
+    sides = _sides(device_graph, geodesics, template, choice, options)  # left/right, eqs. 5-6
     return _labels(found, choice, rejected, sides)
 
 
@@ -366,6 +364,14 @@ def _reject(choice: _Choice, found: HeadHypotheses, options: MatchOptions) -> Bo
     from_head = found.end_matrix[head_slot, :count].astype(np.float64) if count else np.zeros(0)
     return reject(choice.costs, choice.assign, choice.null_costs, options.reject_ratio, from_head,
                   found.head_distances.astype(np.float64) * choice.scale, options.reject_depth, options.head_is_root)
+
+
+def _sides(device_graph: PaddedGraph, geodesics: Geodesics, template: TemplateDescriptors, choice: _Choice,
+           options: MatchOptions) -> SideLabels:
+    """Step 5, left/right and the neck and pelvis nodes on the device; the result in one fetch."""
+    return _fetch(interior_and_sides(
+        device_graph, geodesics, template, choice.assign.astype(np.int32), options.left_right, options.arm_axis,
+        options.arm_anchor, options.interior_hands, options.interior_on_paths, np.float32(choice.scale)))
 
 
 def _status(count: int, num_end_nodes: int, rejected) -> str:

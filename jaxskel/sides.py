@@ -129,7 +129,7 @@ def _swap(assign, first, second, do):
 
 
 class SideLabels(NamedTuple):
-    """What :func:`interior_and_sides` decides (a pytree; fetch it with one ``jax.device_get``).
+    """What :func:`interior_and_sides` decides (a pytree of device arrays).
 
     ``nodes`` (7,): graph node per :data:`~jaxskel.skeleton.LABELLED_JOINTS` (-1 when missing).
     ``assign`` (5,): end-node slot per END_JOINT after the swaps (-1 when none). ``swaps`` (2,):

@@ -1,4 +1,6 @@
-"""End-node labelling (match.py): geodesics, DTW, cost matrix, assignment, left/right, neck/pelvis.
+"""End-node labelling (match.py, label_graph) on synthetic, scooped and CMU graphs; and the synthetic
+body graphs and independent references that test_geodesic, test_template_graph, test_dtw,
+test_assign, test_sides and jaxskel/bench/match.py share.
 
 References are independent of the code under test: SciPy's Dijkstra, a plain NumPy DTW written
 here, dtaidistance, finite differences. Test graphs are sampled along the bones of posed skeletons
