@@ -11,14 +11,15 @@ before the fit (:mod:`jaxskel.fit`) refines it. Here the initial pose is built i
 3. Limbs: two-bone inverse kinematics of each arm and leg towards its end label, the elbow (knee)
    on the circle about the shoulder-hand (hip-foot) axis (:func:`_pose`). Without a graph each
    limb keeps the template's bend.
-4. With a graph, the bends that put each limb's bones closest to the graph's nodes (an arm's: to
-   the nodes off the trunk) (:func:`_bend_limbs`); where neither the legs' axis nor all four limb
-   labels fix the yaw, a search of the torso's turn about its up axis with the bends
-   (:func:`_search_yaw`).
+4. With a graph, the bends that put each limb's bones closest to the graph's nodes
+   (:func:`_bend_limbs`); where neither the legs' axis nor all four limb labels fix the yaw, a
+   search of the torso's turn about its up axis with the bends (:func:`_search_yaw`). An arm is
+   scored against the nodes off the trunk only, an addition beyond the paper
+   (``InitParams.arms_off_trunk=False`` switches it off).
 5. Hanging elbows, an addition beyond the paper: an arm whose branch off the trunk is shorter than
    ``InitParams.hang_arm_length`` arm lengths lies along the torso, where its branch says nothing
    of the bend; its elbow hangs at the side of the hull (:func:`_hang_elbows`).
-   ``hang_arm_length=0`` switches the step off.
+   ``InitParams.hang_arm_length=0`` switches the step off.
 6. The shoulders follow the chest's axis when it is given, turned apart from the hips (in
    :func:`_rest_directions`).
 
@@ -78,6 +79,11 @@ class InitParams(eqx.Module):
     n_coarse_bends: int = eqx.field(static=True, default=4)
     """Bends per limb tried with each of those turns; the best turn and its half-turn flip then
     take the ``n_bends`` bends. Usual 2-6."""
+    arms_off_trunk: bool = eqx.field(static=True, default=True)
+    """Score the arms' bones against the graph's nodes off the trunk (the path head -> pelvis)
+    only, as the fit draws them (``FitParams.free_arm_length``), an addition beyond the paper: an
+    arm hanging against the torso otherwise picks the bend that lays it on the spine. False
+    switches it off: every bone is scored against every node."""
     n_hang_bends: int = eqx.field(static=True, default=36)
     """Bends tried for a hanging elbow (``hang_arm_length``), evenly spaced over a full turn: 36 is
     10 degrees, about 4 cm of the elbow's circle. Usual 24-72."""
@@ -335,9 +341,8 @@ class _Scene(NamedTuple):
 
 
 def _scene(graph: PaddedGraph, body: _Body, params: InitParams) -> _Scene:
-    """The arms' bones are scored against the nodes off the trunk (the path between the Head and
-    Pelvis labels), as the fit draws them (``FitParams.free_arm_length``): an arm hanging against
-    the torso otherwise picks the bend that lays it on the spine."""
+    """The graph as the candidate poses are scored against it; the arms see only the nodes off
+    the trunk (the path between the Head and Pelvis labels) with ``arms_off_trunk``."""
     dtype = body.lengths.dtype
     valid = jnp.asarray(graph.mask)
     nodes = jnp.where(valid[:, None], jnp.asarray(graph.positions, dtype) - body.anchor[None, :], _FAR)
@@ -346,7 +351,7 @@ def _scene(graph: PaddedGraph, body: _Body, params: InitParams) -> _Scene:
     on_path = label_paths(graph, body.lab)
     mask = body.mask
     trunk = (on_path[TRUNK[0]] ^ on_path[TRUNK[1]]) & mask[TRUNK[0]] & mask[TRUNK[1]]
-    arm_nodes = jnp.where(trunk[:, None], _FAR, nodes)
+    arm_nodes = jnp.where(trunk[:, None], _FAR, nodes) if params.arms_off_trunk else nodes
     radius = jnp.where(valid, jnp.asarray(graph.radius, dtype), -_FAR)
     return _Scene(nodes, arm_nodes, radius, on_path, trunk, t)
 

@@ -113,6 +113,29 @@ def test_hanging_elbows_off_gives_the_plain_initialisation(guard):
         assert hung[J[elbow], 2] < plain[J[elbow], 2]
 
 
+def test_arms_off_trunk_off_scores_the_arms_against_every_node():
+    """arms_off_trunk=False (with the hanging elbows off): the arms' bends are scored against every
+    node of the graph, trunk included, as the paper's rule does; on (default), against the nodes
+    off the trunk. Fists close in front of the chest, where the trunk's nodes lie within reach."""
+    pose = np.asarray(TEMPLATE.rest_positions, np.float64).copy()
+    for s, x in (("L", 0.06), ("R", -0.06)):
+        pose[J["Hand" + s]] = (x, -0.20, 1.35)
+    graph, labelled = _merged_arms_graph(pose, trunk_radius=0.12)
+    every_node = np.asarray(graph.positions, np.float64)[np.asarray(graph.mask)]
+    off_trunk = _off_trunk_nodes(graph, labelled)
+    results = []
+    for arms_off_trunk, nodes in ((False, every_node), (True, off_trunk)):
+        params = fit_init.InitParams(hang_arm_length=0.0, arms_off_trunk=arms_off_trunk)
+        init = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, graph, init_params=params))
+        for side, _, elbow, _ in ARMS:
+            expected, best, second = _plain_elbow(init.astype(np.float64), labelled, nodes, side, params)
+            assert second - best > 1e-4
+            np.testing.assert_allclose(init[J[elbow]], expected, atol=REF_ATOL)
+        results.append(init)
+    elbows = [J["ElbowL"], J["ElbowR"]]
+    assert np.all(np.linalg.norm(results[0][elbows] - results[1][elbows], axis=1) > 0.05)
+
+
 def test_init_params_reach_the_initialisation(guard):
     """A deeper ``elbow_depth`` puts the hanging elbows deeper inside the hull; ``hang_arm_length``
     is the branch length, in arm lengths, below which an arm hangs; fit_from_labels passes
