@@ -3,9 +3,10 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from jaxskel import demo, experiment
+from jaxskel import batch, demo, experiment
 from jaxskel.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -25,7 +26,11 @@ def test_demo_and_run_evaluate_the_same_frames_into_the_same_files(tmp_path, mon
     shown = demo.run_demo(tmp_path / "demo", progress=False)
     ran = experiment.run_config(DEMO, overrides=short, out_dir=tmp_path / "run", workers=1, progress=False)
     assert shown == ran
-    assert (tmp_path / "demo" / "frames" / "builtin.csv").read_text() == (tmp_path / "run" / "frames" / "builtin.csv").read_text()
+    # The same frames with the same estimates (the per-frame stage times aside).
+    a, b = (batch.read_frames_csv(tmp_path / name / "frames" / "builtin.csv") for name in ("demo", "run"))
+    assert a["frames"].tolist() == b["frames"].tolist() and len(a["frames"]) >= 3
+    assert a["status"] == b["status"]
+    np.testing.assert_array_equal(a["errors_mm"], b["errors_mm"])
     figures = {p.name for p in (tmp_path / "demo" / "figures").iterdir()}
     assert figures == {p.name for p in (tmp_path / "run" / "figures").iterdir()} | {"frame.png"}
     assert json.loads((tmp_path / "demo" / "metrics.json").read_text()) == json.loads((tmp_path / "run" / "metrics.json").read_text())
