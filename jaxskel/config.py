@@ -19,6 +19,7 @@ import math
 import re
 import types
 import typing
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -311,7 +312,7 @@ def with_method(raw: dict) -> dict:
     return _merge(method_sections(method), raw)
 
 
-def locate(err: ConfigError, files: list[Path], sets: list[tuple[str, str]] = ()) -> ConfigError:
+def locate(err: ConfigError, files: Sequence[Path], sets: Sequence[tuple[str, str]] = ()) -> ConfigError:
     """``err`` naming where its key came from: the last ``--set`` on its branch, else the first of
     ``files`` (the config, then those it extends) that sets it, with the line."""
     if err.key is None or err.line is not None or (err.path or "").startswith("--set "):

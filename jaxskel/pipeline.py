@@ -74,7 +74,7 @@ SMALLEST_PADDED_SIZE = 64
 
 
 def _count(value, low: int) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= low
+    return bool(not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= low)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,14 +308,16 @@ class PoseEstimator:
         self.template = template
         self.options = options
         self.carver = carve.make_carver(rig, options.grid_shape, options.voxel_size, **options.carve.keywords())
-        self._fallback_carver = None
+        self._fallback_carver: carve.Carver | None = None
         self.descriptors = template_graph.template_descriptors(template, paths=options.template.paths)
 
     def fallback_carver(self) -> carve.Carver:
         """The carver of ``options.fallback_grid_shape``, built at its first use: most sequences never need it."""
         if self._fallback_carver is None:
-            self._fallback_carver = carve.make_carver(self.rig, self.options.fallback_grid_shape, self.options.voxel_size,
-                                                      **self.options.carve.keywords())
+            shape = self.options.fallback_grid_shape
+            if shape is None:
+                raise InputError("PoseEstimator.fallback_carver: options.fallback_grid_shape is None (the rule is off)")
+            self._fallback_carver = carve.make_carver(self.rig, shape, self.options.voxel_size, **self.options.carve.keywords())
         return self._fallback_carver
 
     def __call__(self, silhouettes) -> PoseEstimate:
@@ -364,11 +366,13 @@ class PoseEstimator:
 
     def _match(self, staged: GraphEstimate) -> tuple[match.Labels, SkeletalGraph, PaddedGraph]:
         """Labelling (§3.2-3.3), then the head moved to its crown where it was labelled away from the root."""
-        labels = match.label_graph(staged.padded, self.descriptors, self.options.match, root_fill=staged.scooped.root_fill)
-        graph = rules.place_head(staged.graph, labels, staged.carved.grid, self.options.scoop.crown_radius)
-        if graph is staged.graph:
-            return labels, graph, staged.padded
-        return labels, graph, graph.to_padded(staged.padded.positions.shape[0])
+        pruned, padded = staged.graph, staged.padded
+        assert pruned is not None and padded is not None  # the caller stops frames without a graph
+        labels = match.label_graph(padded, self.descriptors, self.options.match, root_fill=staged.scooped.root_fill)
+        graph = rules.place_head(pruned, labels, staged.carved.grid, self.options.scoop.crown_radius)
+        if graph is pruned:
+            return labels, graph, padded
+        return labels, graph, graph.to_padded(padded.positions.shape[0])
 
     def _fit(self, staged: GraphEstimate, graph: SkeletalGraph, padded: PaddedGraph,
              labels: match.Labels) -> tuple[np.ndarray, int]:
@@ -381,7 +385,7 @@ class PoseEstimator:
                                         init_params=opts.fit_init)
         joints, code = jax.device_get((result.joints, result.result))
         joints = np.asarray(joints, dtype=np.float64)
-        if opts.elbows.tolerance > 0:  # off: no need to look for the removed end nodes
+        if opts.elbows.tolerance > 0 and staged.graph is not None:  # off: no need to look for the removed end nodes
             joints = rules.elbows_from_stubs(joints, self.template, rules.pruned_ends(staged.scooped.graph, staged.graph),
                                              opts.elbows)
         return joints, int(code)
@@ -439,8 +443,8 @@ class _LastEstimator:
         last = cls.estimator
         if last is None or last.rig is not rig or last.template is not template or last.options != options:
             cls.estimator = None  # free the old one before compiling the new
-            cls.estimator = PoseEstimator(rig, template, options)
-        return cls.estimator
+            last = cls.estimator = PoseEstimator(rig, template, options)
+        return last
 
 
 def estimate_pose(silhouettes, rig: Rig, template: Template, options: PipelineOptions = PipelineOptions()) -> PoseEstimate:
