@@ -94,7 +94,7 @@ def head_hypotheses(
     head_candidates: int,
     root_always_end: bool,
     normalize_scale: bool,
-    scale_bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]],
+    scale_bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"],
     cost: str | Callable,
     cost_param: float | Float[ArrayLike, ""],
     gamma: float | Float[ArrayLike, ""] | None,
@@ -115,14 +115,15 @@ def head_hypotheses(
         head_candidates: hypotheses ``K`` (static; at most ``N``).
         root_always_end: the root is an end node whatever its degree (static).
         normalize_scale: compute the scales and the resized C (static).
-        scale_bounds: (low, high) limits of the scales (traced).
+        scale_bounds: (low, high) limits of the scales (traced; two scalars or a (2,) array).
         cost, cost_param, gamma: the local cost (static), its parameter and the soft-DTW temperature
             (None: hard DTW), as in :func:`jaxskel.dtw.dtw_cost`.
 
     Returns:
         ``(geodesics, graph, hypotheses)``: the graph's :class:`~jaxskel.geodesic.Geodesics` and
-        its positions and mask as device arrays (``parent`` and ``radius`` None), both for
-        :func:`jaxskel.sides.interior_and_sides`; and the :class:`HeadHypotheses`.
+        its positions and mask as device arrays, with only the fields that
+        :func:`jaxskel.sides.interior_and_sides` reads (the others None: every result array costs
+        dispatch time); and the :class:`HeadHypotheses`.
     """
     geo = tree_geodesics(graph, max_end_nodes, root_always_end)
     order, matrices = _hypotheses(geo, head_candidates)
@@ -152,7 +153,8 @@ def head_hypotheses(
     # The graph's positions and mask come back as device arrays for the sides stage (cheaper than
     # copying the host's arrays again).
     device_graph = PaddedGraph(jnp.asarray(graph.positions, jnp.float32), None, jnp.asarray(graph.mask, bool), None)
-    return geo, device_graph, hypotheses
+    for_sides = Geodesics(geo.depth, geo.ancestors, geo.end_nodes, None, None, None, geo.node_to_end, None, None, None)
+    return for_sides, device_graph, hypotheses
 
 
 class ResizedCosts(NamedTuple):

@@ -32,9 +32,11 @@ every float (``cost_param``, ``gamma``, ``scale_bounds``, the template's lengths
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Bool, Float, Int
 
@@ -324,8 +326,14 @@ def _hypotheses(graph, template, options) -> tuple[Geodesics, PaddedGraph, HeadH
     n_hyp = min(options.head_candidates, options.max_end_nodes)
     geodesics, device_graph, found = head_hypotheses(
         graph, template, options.max_end_nodes, n_hyp, options.root_always_end, options.normalize_scale,
-        options.scale_bounds, options.cost, float(options.cost_param), _gamma(options))
+        _device_bounds(options.scale_bounds), options.cost, float(options.cost_param), _gamma(options))
     return geodesics, device_graph, _fetch(found)
+
+
+@functools.lru_cache(maxsize=16)
+def _device_bounds(bounds: tuple[float, float]):
+    # One (2,) device array per bounds: two Python floats would cost a conversion each per call.
+    return jnp.asarray(bounds, jnp.float32)
 
 
 def _choose_head(found: HeadHypotheses, options: MatchOptions, root_fill) -> _Choice:

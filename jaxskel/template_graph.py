@@ -142,7 +142,7 @@ def template_descriptors(
 
 
 def graph_scale(geodesics: Geodesics, template: TemplateDescriptors,
-                bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]]) -> Float[Array, ""]:
+                bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"]) -> Float[Array, ""]:
     """How much larger the graph is than the template: the farthest end node's distance to the
     root over the template's Head-to-foot distance, clipped to ``bounds``.
 
@@ -162,7 +162,7 @@ def graph_scale(geodesics: Geodesics, template: TemplateDescriptors,
 
 
 def scale_from_reach(reach: Float[ArrayLike, "N"], mask: Bool[ArrayLike, "N"], template: TemplateDescriptors,
-                     bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]]) -> Float[Array, ""]:
+                     bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"]) -> Float[Array, ""]:
     """The scale of :func:`graph_scale` from the distances ``reach`` (N,) of the end nodes (``mask``)
     to the node taken for the head (traceable)."""
     farthest = jnp.max(jnp.where(mask, reach, 0.0))
