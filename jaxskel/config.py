@@ -345,6 +345,9 @@ def _check_sweep(config: ExperimentConfig) -> None:
     key, values = config.sweep.key, config.sweep.values
     if not key:
         return
+    if key == "method":  # a sweep's runs hold every section explicitly: the method would change no value
+        raise ConfigError("expected a key other than method (its presets apply as a config loads): run a config "
+                          "with method: paper beside one with method: default", key="sweep.key")
     for i, value in enumerate(values):
         raw = to_dict(config)
         raw.pop("sweep")

@@ -127,6 +127,8 @@ def test_bad_stage_values_name_key_and_line(tmp_path, text, key):
 def test_a_bad_sweep_value_fails_as_the_config_loads(tmp_path):
     (tmp_path / "c.yaml").write_text("name: c\nexperiment: sweep\nsweep:\n  key: match.cost\n  values: [abs, nonsense]\n")
     assert "key 'sweep.values[1]': match.cost: expected one of" in _error(tmp_path / "c.yaml")
+    (tmp_path / "c.yaml").write_text("name: c\nexperiment: sweep\nsweep:\n  key: method\n  values: [default, paper]\n")
+    assert _error(tmp_path / "c.yaml").startswith(f"{tmp_path / 'c.yaml'}:4: key 'sweep.key': expected a key other than method")
 
 
 def test_method_paper_gives_the_paper_options_and_explicit_keys_override_them(tmp_path):
