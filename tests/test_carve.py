@@ -19,7 +19,7 @@ AMBIGUOUS_PX = 5e-4
 # At most this fraction of voxels may be ambiguous (about 4 x cameras x AMBIGUOUS_PX are; more would
 # make the comparison vacuous).
 MAX_AMBIGUOUS_FRACTION = 0.05
-# The bound for a sphere's visual hull against the sphere's volume.
+# How far (a fraction of the sphere's volume) a sphere's carved volume may lie from the sphere's.
 SPHERE_VOLUME_TOL = 0.10
 # float32 vs float64 projection of the same point, pixels.
 PROJECTION_TOL_PX = 2e-3

@@ -10,7 +10,7 @@ from jaxskel import body, calib, render
 from jaxskel import camera as cam
 from jaxskel.errors import InputError
 
-# The bound for a sphere's silhouette against its analytic ellipse, in pixels.
+# How far (pixels) a wrongly set pixel of a sphere's silhouette may lie from its analytic ellipse.
 SPHERE_BORDER_TOL_PX = 1.0
 # Pixels sampled per check against ray casting (trimesh's pure-Python intersector is slow).
 N_RANDOM_PIXELS = 600
