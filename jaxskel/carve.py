@@ -505,7 +505,7 @@ _FRAME_AXES = dict(
 )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _compiled_stages(distorted, image_shape, grid_shape, block_capacity, sub_capacity) -> dict:
     """The jitted stages for one static configuration, shared by every carver that has it (the rig's
     arrays are arguments, so rigs of the same size and lens model share compiled code)."""
@@ -681,7 +681,7 @@ def make_carver(
         block_capacity = min(n_blocks, max(64, math.ceil(n_blocks * 2 / 9)))
     if sub_capacity is None:
         sub_capacity = 4 * block_capacity
-    for name, value, most in (("block_capacity", block_capacity, n_blocks), ("sub_capacity", sub_capacity, 8 * n_blocks)):
+    for name, value in (("block_capacity", block_capacity), ("sub_capacity", sub_capacity)):
         if isinstance(value, bool) or int(value) != value or not 1 <= value:
             raise InputError(f"make_carver.{name}: expected a positive integer, got {value!r}")
     block_capacity, sub_capacity = min(int(block_capacity), n_blocks), min(int(sub_capacity), 8 * n_blocks)
@@ -940,7 +940,7 @@ def carve_hull_tables(silhouettes, tables: PixelTables, grid: GridSpec, *, min_v
         raise InputError(f"carve_hull_tables.grid: expected a grid on the tables' lattice {lattice}, got {grid}")
     if np.any(start < 0) or np.any(start + np.asarray(grid.shape) > np.asarray(lattice.shape)):
         return carve_hull_numpy(silhouettes, tables.rig, grid, min_views=min_views)
-    window = tuple(slice(int(s), int(s) + n) for s, n in zip(start, grid.shape))
+    window = tuple(slice(int(s), int(s) + n) for s, n in zip(start, grid.shape, strict=True))
     pixels = _with_unseen_pixel(np.asarray(silhouettes).astype(bool))
     occupied = tables.seen_by[window] >= min_views
     for c in range(pixels.shape[0]):

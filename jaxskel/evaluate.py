@@ -89,7 +89,7 @@ def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Ite
     worst = _worst_joint_error(errors_mm, ok)
     block["all_joints_within"] = {str(t): (float(np.mean(worst <= t)) if n else 0.0) for t in WITHIN_THRESHOLDS_MM}
     shares = joints_within_curve(errors_mm, ok, WITHIN_THRESHOLDS_MM)
-    block["joints_within"] = {str(t): float(v) for t, v in zip(WITHIN_THRESHOLDS_MM, shares)}
+    block["joints_within"] = {str(t): float(v) for t, v in zip(WITHIN_THRESHOLDS_MM, shares, strict=True)}
     return block
 
 
@@ -138,7 +138,7 @@ def paper_totals(sequences: Iterable[str]) -> tuple[int, ...] | None:
     """The paper's frames and limb errors summed over those of ``sequences`` in its Table 1 (None
     when there are none): over all ten, its "Average" row."""
     rows = [PAPER_TABLE1[s] for s in dict.fromkeys(sequences) if s in PAPER_SEQUENCES]
-    return tuple(int(sum(column)) for column in zip(*rows)) if rows else None
+    return tuple(int(sum(column)) for column in zip(*rows, strict=True)) if rows else None
 
 
 def _row(name: str, frames: int, limb_errors: Mapping, paper: tuple[int, ...] | None, covers: list[str]) -> dict:

@@ -52,7 +52,7 @@ def run_evaluation(config: ExperimentConfig, out: Path, scheduler=None, workers=
     metrics = evaluate.build_metrics(per_sequence, timing)
     _write_json(out / "metrics.json", metrics)
     errors = [f"{name} frame {frame}: {message}" for name, seq in per_sequence.items()
-              for frame, message in zip(seq["frames"], seq["messages"]) if message]
+              for frame, message in zip(seq["frames"], seq["messages"], strict=True) if message]
     (out / "errors.txt").write_text("".join(e + "\n" for e in errors))
     (out / "table1.md").write_text(evaluate.table1_markdown(metrics))
     (out / "table1.csv").write_text(evaluate.table1_csv(metrics))

@@ -324,7 +324,7 @@ def test_batch_equals_frame_by_frame():
     carver = carve.make_carver(rig)
     batch = carve.carve_batch(frames, carver)
     assert len(batch) == 3
-    for frames_i, result in zip(frames, batch):
+    for frames_i, result in zip(frames, batch, strict=True):
         single = carve.carve_frame(frames_i, carver)
         assert single.grid == result.grid and single.status == result.status
         assert np.array_equal(single.occupancy, result.occupancy)

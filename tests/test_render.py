@@ -86,7 +86,7 @@ def check_against_ray_casting(rig, mesh, silhouettes, rng, directions_of=None, n
         rendered = silhouettes[i][rows, cols]
         assert hits.any() and not hits.all()
         wrong = np.nonzero(hits != rendered)[0]
-        assert len(wrong) == 0, f"{camera.name}: {len(wrong)} of {len(rows)} pixels disagree, e.g. {list(zip(rows[wrong][:5], cols[wrong][:5]))}"
+        assert len(wrong) == 0, f"{camera.name}: {len(wrong)} of {len(rows)} pixels disagree, e.g. {list(zip(rows[wrong][:5], cols[wrong][:5], strict=True))}"
 
 
 def distorted_ray_directions(camera, rows, cols):

@@ -87,11 +87,11 @@ def _numpy_peer(frames, rig, carver, results, repeats: int) -> dict:
     start = time.perf_counter()
     tables = carve.pixel_tables(rig, carve.placement_lattice(carver))
     build_s = time.perf_counter() - start
-    for f, result in zip(frames, results):
+    for f, result in zip(frames, results, strict=True):
         peer = carve.carve_hull_tables(f, tables, result.grid, min_views=carver.min_views)
         differ = int((peer != result.occupancy).sum())
         assert differ <= 1e-3 * peer.size, f"carve_frame and the NumPy peer differ in {differ} voxels"
-    pairs = list(zip(frames, (r.grid for r in results)))
+    pairs = list(zip(frames, (r.grid for r in results), strict=True))
     ms = median_ms(lambda pair: carve.carve_hull_tables(pair[0], tables, pair[1], min_views=carver.min_views), pairs,
                    max(len(pairs), repeats // 4))
     return {"numpy_ms": ms, "numpy_tables_s": build_s, "numpy_tables_mb": tables.nbytes / 1e6,

@@ -65,7 +65,7 @@ def make_frames(n: int, seed: int = 0, noise: float = NOISE_M):
         poses.append(pose)
         graphs.append(sg.graph)
         labelled.append(jnp.asarray(sg.labelled))
-    inits = [fit_init.init_joints_from_labels(lab, template, g) for lab, g in zip(labelled, graphs)]
+    inits = [fit_init.init_joints_from_labels(lab, template, g) for lab, g in zip(labelled, graphs, strict=True)]
     return template, poses, graphs, labelled, inits
 
 
@@ -91,7 +91,7 @@ def _frames_ms(fns: dict, n_frames: int, reps: int) -> dict:
 
 
 def _accuracy(results, poses):
-    errors = [np.linalg.norm(np.asarray(r.joints) - p, axis=1) for r, p in zip(results, poses)]
+    errors = [np.linalg.norm(np.asarray(r.joints) - p, axis=1) for r, p in zip(results, poses, strict=True)]
     return {
         "median_error_mm": 1e3 * float(np.median(np.concatenate(errors))),
         "failed_frames": int(sum(e.max() > POSE_FAIL_M for e in errors)),
@@ -129,7 +129,7 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int, params: fit.Fi
     k = params.samples_per_bone
     res_fn = jax.jit(lambda y, a: jnp.concatenate(fit._residual_parts(y, a, k)[2]))
     jac_fn = jax.jit(jax.jacfwd(lambda y, a: jnp.concatenate(fit._residual_parts(y, a, k)[2])))
-    setups = [prepare(g, i, lab) for g, i, lab in zip(graphs[:n_frames], inits, labelled)]
+    setups = [prepare(g, i, lab) for g, i, lab in zip(graphs[:n_frames], inits, labelled, strict=True)]
     tolerances = scipy_tolerances(params)
 
     def solve(i):
@@ -212,7 +212,7 @@ def run_cmu(quick: bool = False) -> dict:
 
     ms = _frames_ms({"fit": fit_frame, "init": init_frame}, len(frames), 3 if quick else 5)
     results = [fit_frame(i) for i in range(len(frames))]
-    errors = np.concatenate([np.linalg.norm(np.asarray(r.joints) - f["truth"], axis=1) for r, f in zip(results, frames)])
+    errors = np.concatenate([np.linalg.norm(np.asarray(r.joints) - f["truth"], axis=1) for r, f in zip(results, frames, strict=True)])
     return {
         "ms": ms["fit"],
         "init_ms": ms["init"],
@@ -260,9 +260,9 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 
     solvers = {}
     for name, prm in variants.items():
-        res = [fit.fit_joints(g, lengths, i, lab, mask, prm) for g, i, lab in zip(graphs, inits, labelled)]
+        res = [fit.fit_joints(g, lengths, i, lab, mask, prm) for g, i, lab in zip(graphs, inits, labelled, strict=True)]
         solvers[name] = {"ms": frame_ms[name], **_accuracy(res, poses)}
-    acc = _accuracy([fit.fit_skeleton(g, template, i, lab) for g, i, lab in zip(graphs, inits, labelled)], poses)
+    acc = _accuracy([fit.fit_skeleton(g, template, i, lab) for g, i, lab in zip(graphs, inits, labelled, strict=True)], poses)
     out = {
         "jaxskel_ms": frame_ms["jaxskel"],
         "batched_ms": batch_ms["vmap"] / n_frames,

@@ -54,7 +54,7 @@ class _Painter:
         i1 = np.minimum(g.world_to_index(hi) + 1, np.asarray(g.shape))
         if np.any(i1 <= i0):
             return None, None
-        sl = tuple(slice(a, b) for a, b in zip(i0, i1))
+        sl = tuple(slice(a, b) for a, b in zip(i0, i1, strict=True))
         axes = [g.origin[a] + (np.arange(i0[a], i1[a]) + 0.5) * g.voxel_size for a in range(3)]
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         return sl, (pts - self.center) @ self.rot  # world -> body frame
