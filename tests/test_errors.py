@@ -708,7 +708,7 @@ def _config(tmp_path, text, name="c.yaml") -> Path:
 
 
 @pytest.mark.parametrize("text, key, line, fragment", [
-    ("name: x\nnmae: y\n", "nmae", 2, "unknown key (known: carve, data"),
+    ("name: x\nnmae: y\n", "nmae", 2, "unknown key (known: carve, chest, data"),
     ("data:\n  source: cmu\n  sequnces: [13_29]\n", "data.sequnces", 3, "unknown key (known: builtin_seconds"),
     ("grid:\n  voxel_size: fifteen\n", "grid.voxel_size", 2, "expected a number, got 'fifteen'"),
     ("data:\n  frame_step: 1.5\n", "data.frame_step", 2, "expected an integer, got 1.5"),
@@ -765,7 +765,7 @@ def test_config_error_in_an_extended_file_names_that_file(tmp_path):
 
 def test_config_override_errors_name_the_key_without_a_line(tmp_path):
     path = _config(tmp_path, "grid:\n  voxel_size: 0.015\n")
-    with raises(ConfigError, f"{path}: key 'grid.voxel_size': expected a number, got 'big'") as info:
+    with raises(ConfigError, "--set grid.voxel_size=big: key 'grid.voxel_size': expected a number, got 'big'") as info:
         config.load_config(path, ["grid.voxel_size=big"])
     assert info.value.line is None  # the bad value came from --set, not from line 2
     with raises(ConfigError, f"{path}: override 'grid.voxel_size': expected key=value"):
