@@ -164,6 +164,7 @@ def test_killed_run_resumes_to_the_same_metrics(cmu_dir, tmp_path):
     assert (killed / "metrics.json").read_bytes() == (clean / "metrics.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_frames_carved_on_the_fallback_grid_are_recorded(tmp_path):
     """A grid of 0.72 x 0.72 x 0.96 m cuts every frame of the built-in walk (a 1.7 m body): each
     frame is carved again on the 96 x 96 x 128 fallback, and the per-frame table and metrics say

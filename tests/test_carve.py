@@ -97,7 +97,8 @@ def sphere_silhouettes(rig: Rig, centre, radius) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("seed", range(6))
+# The first rig runs by default; the others with the slow tests.
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in range(1, 6))])
 def test_same_voxels_as_numpy_reference_on_random_rigs(seed):
     rng = np.random.default_rng(seed)
     shape = (int(rng.integers(12, 30)), int(rng.integers(12, 30)), int(rng.integers(10, 26)))
@@ -125,6 +126,7 @@ def test_same_voxels_with_odd_image_sizes_and_a_camera_inside_the_grid(seed):
         assert_matches_reference(carve.carve_hull(silhouettes, rig, grid, min_views=min_views), silhouettes, rig, grid, min_views)
 
 
+@pytest.mark.slow
 def test_reference_match_does_not_depend_on_the_fast_path():
     """Capacities too small for the frame: the dense fallback gives the same voxels, and says so."""
     rng = np.random.default_rng(11)
@@ -217,6 +219,7 @@ def test_full_silhouettes_give_the_full_grid_where_cameras_see():
         assert np.all((occupancy == (seen_by >= min_views)) | ambiguous)
 
 
+@pytest.mark.slow
 def test_precomputed_pixel_tables_carve_the_reference_voxels():
     """The NumPy peer with tables built once per rig equals the reference that projects every voxel
     (but for voxels on a pixel border: the two compute voxel centres from different origins, equal
@@ -335,6 +338,7 @@ def test_batch_equals_frame_by_frame():
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_new_frames_and_origins_do_not_recompile():
     rng = np.random.default_rng(2)
     grid = GridSpec(shape=(24, 24, 16), voxel_size=0.03, origin=(-0.36, -0.36, 0.0))

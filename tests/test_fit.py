@@ -194,6 +194,7 @@ def test_left_axis_sets_the_initial_torso():
             assert joint_errors(flipped[girdle], pose[girdle]).min() > 0.1
 
 
+@pytest.mark.slow
 def test_fit_from_labels_is_the_initialisation_then_the_fit(frames):
     # The pipeline's one compiled call must give what its two public steps give, and the known pose.
     pose, sg, _ = frames[0]
@@ -404,6 +405,7 @@ def _merged_arms_graph(pose, step=0.03, trunk_radius=0.05):
     return graph, np.array([pos[nodes[j]] for j in skeleton.LABELLED_JOINTS], np.float32)
 
 
+@pytest.mark.slow
 def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     J = skeleton.JOINT_INDEX
     pose = np.asarray(TEMPLATE.rest_positions, np.float64)  # arms hanging at the sides

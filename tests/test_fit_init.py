@@ -113,6 +113,7 @@ def test_hanging_elbows_off_gives_the_plain_initialisation(guard):
         assert hung[J[elbow], 2] < plain[J[elbow], 2]
 
 
+@pytest.mark.slow
 def test_arms_off_trunk_off_scores_the_arms_against_every_node():
     """arms_off_trunk=False (with the hanging elbows off): the arms' bends are scored against every
     node of the graph, trunk included, as the paper's rule does; on (default), against the nodes
@@ -136,6 +137,7 @@ def test_arms_off_trunk_off_scores_the_arms_against_every_node():
     assert np.all(np.linalg.norm(results[0][elbows] - results[1][elbows], axis=1) > 0.05)
 
 
+@pytest.mark.slow
 def test_init_params_reach_the_initialisation(guard):
     """A deeper ``elbow_depth`` puts the hanging elbows deeper inside the hull; ``hang_arm_length``
     is the branch length, in arm lengths, below which an arm hangs; fit_from_labels passes
@@ -179,6 +181,7 @@ def test_init_params_reach_the_initialisation(guard):
     assert np.abs(np.asarray(default) - np.asarray(init)).max() > 0.05
 
 
+@pytest.mark.slow
 def test_float_init_params_do_not_recompile(guard):
     graph, labelled = guard
     f = fit_init._init_graph_jit

@@ -760,6 +760,7 @@ def test_labelling_accuracy_scoring_rules():
     assert refused.value.code == 2
 
 
+@pytest.mark.slow
 def test_labelling_accuracy_bound_before_pruning(cmu_dir):
     """The experiment's bound: a frame is reachable before pruning when the scooped graph has an end
     node within 10 cm of all five end joints. On two frames of a walk (16_11: every end node apart

@@ -445,6 +445,7 @@ def _frames_without_times(path):
     return [[row[k] for k in keep] for row in rows]
 
 
+@pytest.mark.slow
 def test_demo_config_runs_are_byte_identical(tmp_path):
     """The demo config (6 frames) in this process and in a fresh process with another hash seed:
     metrics.json and the tables byte for byte, the per-frame table up to its stage
@@ -493,6 +494,7 @@ def _blobs(rng, shape, threshold):
     return np.kron(coarse, np.ones((4, 4)))[:, :H, :W] > threshold
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), min_views=st.integers(1, N_CAMERAS), removed=st.floats(0.1, 0.9))
 def test_carving_is_monotone_in_the_silhouettes(seed, min_views, removed):
