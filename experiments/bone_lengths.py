@@ -30,9 +30,15 @@ from jaxskel import fit, fit_init  # noqa: E402
 from jaxskel.skeleton import BONES, JOINTS, Template, random_pose, symmetric_template  # noqa: E402
 
 SUBJECT_LEFT = {  # metres, z up: a 1.78 m adult
-    "Head": (0.0, 0.0, 1.78), "Neck": (0.0, 0.0, 1.52), "Pelvis": (0.0, 0.0, 1.01),
-    "ShoulderL": (0.19, 0.0, 1.48), "ElbowL": (0.23, 0.0, 1.18), "HandL": (0.26, 0.0, 0.91),
-    "HipL": (0.10, 0.0, 0.96), "KneeL": (0.10, 0.02, 0.52), "FootL": (0.10, 0.0, 0.08),
+    "Head": (0.0, 0.0, 1.78),
+    "Neck": (0.0, 0.0, 1.52),
+    "Pelvis": (0.0, 0.0, 1.01),
+    "ShoulderL": (0.19, 0.0, 1.48),
+    "ElbowL": (0.23, 0.0, 1.18),
+    "HandL": (0.26, 0.0, 0.91),
+    "HipL": (0.10, 0.0, 0.96),
+    "KneeL": (0.10, 0.02, 0.52),
+    "FootL": (0.10, 0.0, 0.08),
 }
 
 
@@ -45,8 +51,14 @@ def subject_pose(rng, template: Template) -> np.ndarray:
     return random_pose(rng, template, limb_angle=(0.3, 1.0), torso_angle=(0.05, 0.3), floor_shift=0.0)
 
 
-def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: float = 0.005,
-        seed: int = 0, verbose: bool = True) -> dict:
+def run(
+    n_frames: int = 6,
+    iterations: int = 150,
+    error: float = 0.12,
+    noise: float = 0.005,
+    seed: int = 0,
+    verbose: bool = True,
+) -> dict:
     """Estimate the bone lengths; returns the true, initial and estimated lengths (m) and errors."""
     rng = np.random.default_rng(seed)
     subject = subject_template()
@@ -73,6 +85,7 @@ def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: fl
         def total(ll):
             losses, res = jax.lax.map(lambda fr: frame_loss(jnp.exp(ll), fr), (graphs, labelled, mask))
             return jnp.mean(losses), res
+
         (value, res), grad = jax.value_and_grad(total, has_aux=True)(log_lengths)
         return value, grad, res
 
@@ -88,21 +101,29 @@ def run(n_frames: int = 6, iterations: int = 150, error: float = 0.12, noise: fl
         m1 = beta1 * m1 + (1 - beta1) * grad
         m2 = beta2 * m2 + (1 - beta2) * grad**2
         step = lr * (m1 / (1 - beta1**it)) / (jnp.sqrt(m2 / (1 - beta2**it)) + 1e-12)
-        theta = theta - step * (0.99 ** it)  # a slowly shrinking step settles the last millimetres
+        theta = theta - step * (0.99**it)  # a slowly shrinking step settles the last millimetres
         history.append(float(value))
         if verbose and (it == 1 or it % 25 == 0):
             err = np.abs(np.exp(np.asarray(theta)) - true)
-            print(f"  iteration {it:4d}  loss {float(value):.3e}  mean |error| {1e3 * err.mean():6.1f} mm"
-                  f"  fits successful {int(np.sum(np.asarray(res.result) == 0))}/{n_frames}")
+            print(
+                f"  iteration {it:4d}  loss {float(value):.3e}  mean |error| {1e3 * err.mean():6.1f} mm"
+                f"  fits successful {int(np.sum(np.asarray(res.result) == 0))}/{n_frames}"
+            )
     estimate = np.exp(np.asarray(theta, np.float64))
     before = np.abs(wrong - true)
     after = np.abs(estimate - true)
     return {
-        "true": true, "initial": wrong, "estimate": estimate,
-        "mean_error_before_mm": 1e3 * before.mean(), "max_error_before_mm": 1e3 * before.max(),
-        "mean_error_after_mm": 1e3 * after.mean(), "max_error_after_mm": 1e3 * after.max(),
-        "mean_relative_before": float(np.mean(before / true)), "mean_relative_after": float(np.mean(after / true)),
-        "loss_history": history, "seconds": time.perf_counter() - start,
+        "true": true,
+        "initial": wrong,
+        "estimate": estimate,
+        "mean_error_before_mm": 1e3 * before.mean(),
+        "max_error_before_mm": 1e3 * before.max(),
+        "mean_error_after_mm": 1e3 * after.mean(),
+        "max_error_after_mm": 1e3 * after.max(),
+        "mean_relative_before": float(np.mean(before / true)),
+        "mean_relative_after": float(np.mean(after / true)),
+        "loss_history": history,
+        "seconds": time.perf_counter() - start,
     }
 
 
@@ -118,12 +139,16 @@ def main(argv=None) -> None:
     out = run(args.frames, args.iterations, args.error, args.noise, args.seed)
     print(f"\n{'bone':22s}{'true mm':>9s}{'start mm':>10s}{'estimate mm':>13s}{'error mm':>10s}")
     for b, (p, c) in enumerate(BONES):
-        print(f"{JOINTS[p] + '-' + JOINTS[c]:22s}{1e3 * out['true'][b]:9.1f}{1e3 * out['initial'][b]:10.1f}"
-              f"{1e3 * out['estimate'][b]:13.1f}{1e3 * (out['estimate'][b] - out['true'][b]):10.1f}")
-    print(f"\nmean |error| before {out['mean_error_before_mm']:.1f} mm ({100 * out['mean_relative_before']:.1f} %), "
-          f"after {out['mean_error_after_mm']:.1f} mm ({100 * out['mean_relative_after']:.1f} %); "
-          f"max before {out['max_error_before_mm']:.1f} mm, after {out['max_error_after_mm']:.1f} mm "
-          f"({out['seconds']:.1f} s)")
+        print(
+            f"{JOINTS[p] + '-' + JOINTS[c]:22s}{1e3 * out['true'][b]:9.1f}{1e3 * out['initial'][b]:10.1f}"
+            f"{1e3 * out['estimate'][b]:13.1f}{1e3 * (out['estimate'][b] - out['true'][b]):10.1f}"
+        )
+    print(
+        f"\nmean |error| before {out['mean_error_before_mm']:.1f} mm ({100 * out['mean_relative_before']:.1f} %), "
+        f"after {out['mean_error_after_mm']:.1f} mm ({100 * out['mean_relative_after']:.1f} %); "
+        f"max before {out['max_error_before_mm']:.1f} mm, after {out['max_error_after_mm']:.1f} mm "
+        f"({out['seconds']:.1f} s)"
+    )
 
 
 if __name__ == "__main__":

@@ -38,9 +38,22 @@ if str(ROOT) not in sys.path:
 #: A hull voxel farther than this (metres) outside every bone's capsule is unexplained (3 voxels).
 MARGIN = 0.045
 #: Capsule radius (metres) of each bone, by its child joint: the torso, head and limbs of an adult.
-BONE_RADII = {"Neck": 0.13, "Head": 0.09, "ShoulderL": 0.06, "ShoulderR": 0.06, "ElbowL": 0.05, "ElbowR": 0.05,
-              "HandL": 0.04, "HandR": 0.04, "HipL": 0.10, "HipR": 0.10, "KneeL": 0.08, "KneeR": 0.08,
-              "FootL": 0.05, "FootR": 0.05}
+BONE_RADII = {
+    "Neck": 0.13,
+    "Head": 0.09,
+    "ShoulderL": 0.06,
+    "ShoulderR": 0.06,
+    "ElbowL": 0.05,
+    "ElbowR": 0.05,
+    "HandL": 0.04,
+    "HandR": 0.04,
+    "HipL": 0.10,
+    "HipR": 0.10,
+    "KneeL": 0.08,
+    "KneeR": 0.08,
+    "FootL": 0.05,
+    "FootR": 0.05,
+}
 
 
 def unexplained_voxels(joints: np.ndarray, centres: np.ndarray, margin: float = MARGIN) -> int:
@@ -59,12 +72,12 @@ def unexplained_voxels(joints: np.ndarray, centres: np.ndarray, margin: float = 
 
 
 def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, progress: bool = True) -> dict:
+    from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
     from jaxskel import batch, datasets, match, pipeline, render, skeleton
     from jaxskel.config import DataConfig, ExperimentConfig
     from jaxskel.errors import InputError
     from jaxskel.prune import drop_branch, prune_graph
 
-    from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
     cmu_dir = datasets.cmu_dir()
     if sequences is None:
         sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
@@ -84,7 +97,9 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
             if staged.padded is None:
                 continue
             grid = staged.carved.grid
-            centres = np.asarray(grid.origin) + (np.argwhere(np.asarray(staged.carved.occupancy)) + 0.5) * grid.voxel_size
+            centres = (
+                np.asarray(grid.origin) + (np.argwhere(np.asarray(staged.carved.occupancy)) + 0.5) * grid.voxel_size
+            )
             six = prune_graph(staged.scooped.graph, **{**prune, "min_end_nodes": 6})
             graphs = [staged.graph]
             ends = [int(e) for e in six.end_nodes() if e != 0]
@@ -96,19 +111,26 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
                         continue
             for graph in graphs:
                 padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
-                labels = match.label_graph(padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill)
+                labels = match.label_graph(
+                    padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill
+                )
                 placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
                 if placed is not graph:
                     graph, padded = placed, placed.to_padded(padded.positions.shape[0])
-                right = bool(labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5],
-                                                   truth_all[frame])["joints_lr"].all())
+                right = bool(
+                    labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth_all[frame])[
+                        "joints_lr"
+                    ].all()
+                )
                 if not (labels.nodes >= 0).any():
                     record["variants"].append({"right": right, "unexplained": None})
                     continue
                 joints, _ = estimator._fit(graph, padded, labels, grid)
                 record["variants"].append({"right": right, "unexplained": unexplained_voxels(joints, centres)})
         if progress:
-            print(f"{seq}: {len(frames)} frames so far, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"{seq}: {len(frames)} frames so far, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True
+            )
     counts = {"frames": len(frames), "pipeline": 0, "chosen": 0, "best_in_hindsight": 0, "switched": 0}
     for record in frames:
         variants = record["variants"]
@@ -125,17 +147,31 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
         counts["pipeline"] += variants[0]["right"]
         counts["chosen"] += pick["right"]
         counts["best_in_hindsight"] += any(v["right"] for v in variants)
-    return {"definition": {"step": step, "offset": offset, "min_gain": min_gain, "margin_m": MARGIN,
-                           "bone_radii_m": BONE_RADII, "tolerance_m": labelling.TOLERANCE},
-            "counts": counts, "wall_s": time.perf_counter() - start, "frames": frames}
+    return {
+        "definition": {
+            "step": step,
+            "offset": offset,
+            "min_gain": min_gain,
+            "margin_m": MARGIN,
+            "bone_radii_m": BONE_RADII,
+            "tolerance_m": labelling.TOLERANCE,
+        },
+        "counts": counts,
+        "wall_s": time.perf_counter() - start,
+        "frames": frames,
+    }
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=int, default=20, help="every STEP-th frame (default 20)")
     parser.add_argument("--offset", type=int, default=0, help="start at this frame (default 0)")
-    parser.add_argument("--min-gain", type=float, default=0.3,
-                        help="share of the unexplained voxels another variant must save to be chosen (default 0.3)")
+    parser.add_argument(
+        "--min-gain",
+        type=float,
+        default=0.3,
+        help="share of the unexplained voxels another variant must save to be chosen (default 0.3)",
+    )
     parser.add_argument("--sequences", nargs="*", help="sequence names (default: the Table 1 sequences present)")
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
@@ -145,9 +181,11 @@ def main(argv=None) -> int:
         parser.error("--min-gain must be a share in [0, 1]")
     result = run(args.step, args.offset, args.min_gain, args.sequences)
     c = result["counts"]
-    print(f"{c['frames']} frames: head, hands and feet all right with the pipeline's graph {c['pipeline']}, "
-          f"with the variant chosen by the hull {c['chosen']} ({c['switched']} switched), with the best variant "
-          f"in hindsight {c['best_in_hindsight']}; {result['wall_s']:.0f} s")
+    print(
+        f"{c['frames']} frames: head, hands and feet all right with the pipeline's graph {c['pipeline']}, "
+        f"with the variant chosen by the hull {c['chosen']} ({c['switched']} switched), with the best variant "
+        f"in hindsight {c['best_in_hindsight']}; {result['wall_s']:.0f} s"
+    )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")

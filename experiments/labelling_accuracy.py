@@ -79,9 +79,19 @@ def _methods():
         "default": (match.MatchOptions(), {}),
         "paper": (match.PAPER_OPTIONS, {"paths": "bones"}),
         # The defaults before they were chosen on real graphs (commit 9efa6ab), for comparison.
-        "previous": (match.MatchOptions(max_end_nodes=16, head_candidates=1, reject_ratio=0.8, reject_depth=0.15,
-                                        arm_axis="hips", arm_anchor="partner", interior_hands=True,
-                                        normalize_scale=True), {"paths": "bones"}),
+        "previous": (
+            match.MatchOptions(
+                max_end_nodes=16,
+                head_candidates=1,
+                reject_ratio=0.8,
+                reject_depth=0.15,
+                arm_axis="hips",
+                arm_anchor="partner",
+                interior_hands=True,
+                normalize_scale=True,
+            ),
+            {"paths": "bones"},
+        ),
     }
 
 
@@ -97,12 +107,25 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
     own = np.linalg.norm(found - target, axis=1) < TOLERANCE  # NaN compares False
     either = own | (np.linalg.norm(found - mirror, axis=1) < TOLERANCE)
     ends = positions[np.asarray(end_nodes, dtype=np.int64)]
-    reach = np.linalg.norm(ends[:, None, :] - target[None, :, :], axis=-1).min(axis=0) < TOLERANCE if len(ends) else np.zeros(5, bool)
+    reach = (
+        np.linalg.norm(ends[:, None, :] - target[None, :, :], axis=-1).min(axis=0) < TOLERANCE
+        if len(ends)
+        else np.zeros(5, bool)
+    )
     return {"joints_lr": own, "joints_any": either, "reachable": bool(np.all(reach)), "joints_reachable": reach}
 
 
-def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: bool = True, grid_shape=None,
-        offset: int = 0, fallback: bool = True, n_cameras: int | None = None) -> dict:
+def run(
+    step: int = 100,
+    sequences=None,
+    cmu_dir=None,
+    prune=None,
+    progress: bool = True,
+    grid_shape=None,
+    offset: int = 0,
+    fallback: bool = True,
+    n_cameras: int | None = None,
+) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
     from jaxskel import batch, datasets, match, pipeline, render, skeleton, template_graph
     from jaxskel.config import DataConfig, ExperimentConfig, RigConfig, build
@@ -192,48 +215,83 @@ def run(step: int = 100, sequences=None, cmu_dir=None, prune=None, progress: boo
                 c["head_switched"] += labels.hypothesis > 0
                 if score["joints_lr"].all():  # eq. 6's nodes, where the end nodes are right
                     for k, joint in ((5, "Neck"), (6, "Pelvis")):
-                        interior_m[name][joint].append(float(np.linalg.norm(
-                            graph.positions[labels.nodes[k]] - truth[skeleton.JOINT_INDEX[joint]])))
+                        interior_m[name][joint].append(
+                            float(np.linalg.norm(graph.positions[labels.nodes[k]] - truth[skeleton.JOINT_INDEX[joint]]))
+                        )
                 if name == "default":  # either graph: a head the pipeline moves to its crown counts
                     raw["reachable_either"] += bool((near | score["joints_reachable"]).all())
-                record[name] = {"status": status, "labels": labels.nodes[:5].tolist(), "reachable": score["reachable"],
-                                "lr": score["joints_lr"].tolist(), "any_side": score["joints_any"].tolist(),
-                                "hypothesis": labels.hypothesis}
+                record[name] = {
+                    "status": status,
+                    "labels": labels.nodes[:5].tolist(),
+                    "reachable": score["reachable"],
+                    "lr": score["joints_lr"].tolist(),
+                    "any_side": score["joints_any"].tolist(),
+                    "hypothesis": labels.hypothesis,
+                }
             frames_out.append(record)
         per_seq[seq] = {name: _summary(c) for name, c in counts.items()}
         if progress:
             d = per_seq[seq]["default"]
-            print(f"{seq}: {d['frames']} frames, all five right {d['share_lr']:.1%} (any side {d['share_any_side']:.1%}), "
-                  f"reachable {d['reachable']}, {time.perf_counter() - t_seq:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"{seq}: {d['frames']} frames, all five right {d['share_lr']:.1%} (any side {d['share_any_side']:.1%}), "
+                f"reachable {d['reachable']}, {time.perf_counter() - t_seq:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     raw_total = sum(scooped_reach.values(), Counter())
-    total = {name: _summary(sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter()))
-             for name in methods}
+    total = {
+        name: _summary(
+            sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter())
+        )
+        for name in methods
+    }
     return {
-        "definition": {"tolerance_m": TOLERANCE, "step": step, "grid_shape": list(options.grid_shape), "offset": offset,
-                       "n_cameras": RigConfig().n_cameras if n_cameras is None else n_cameras,
-                       "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
-                       "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
-                       "prune": prune, "methods": {
-                           "default": "MatchOptions()", "paper": "PAPER_OPTIONS, paths='bones'",
-                           "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
-                                       "reject_ratio=0.8, reject_depth=0.15, arm_axis='hips', arm_anchor='partner', "
-                                       "interior_hands=True, normalize_scale=True), paths='bones'"}},
+        "definition": {
+            "tolerance_m": TOLERANCE,
+            "step": step,
+            "grid_shape": list(options.grid_shape),
+            "offset": offset,
+            "n_cameras": RigConfig().n_cameras if n_cameras is None else n_cameras,
+            "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
+            "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
+            "prune": prune,
+            "methods": {
+                "default": "MatchOptions()",
+                "paper": "PAPER_OPTIONS, paths='bones'",
+                "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
+                "reject_ratio=0.8, reject_depth=0.15, arm_axis='hips', arm_anchor='partner', "
+                "interior_hands=True, normalize_scale=True), paths='bones'",
+            },
+        },
         "sequences": per_seq,
         "total": total,
         "fallback_frames": fallback_frames,
-        "graph_quality": {"five_end_nodes": five_ends, "frames": len(frames_out),
-                          "reachable_before_pruning": {
-                              "frames": raw_total["reachable"],
-                              "share": raw_total["reachable"] / raw_total["frames"] if raw_total["frames"] else float("nan"),
-                              "unreachable": {j: raw_total[f"unreachable:{j}"] for j in END_JOINTS},
-                              "either_graph": raw_total["reachable_either"],
-                              "sequences": {s: {"frames": c["frames"], "reachable": c["reachable"]}
-                                            for s, c in scooped_reach.items()}},
-                          "nearest_end_node_m": {"median": float(np.median(nearest_end_m)) if nearest_end_m else None,
-                                                 "p95": float(np.percentile(nearest_end_m, 95)) if nearest_end_m else None}},
+        "graph_quality": {
+            "five_end_nodes": five_ends,
+            "frames": len(frames_out),
+            "reachable_before_pruning": {
+                "frames": raw_total["reachable"],
+                "share": raw_total["reachable"] / raw_total["frames"] if raw_total["frames"] else float("nan"),
+                "unreachable": {j: raw_total[f"unreachable:{j}"] for j in END_JOINTS},
+                "either_graph": raw_total["reachable_either"],
+                "sequences": {
+                    s: {"frames": c["frames"], "reachable": c["reachable"]} for s, c in scooped_reach.items()
+                },
+            },
+            "nearest_end_node_m": {
+                "median": float(np.median(nearest_end_m)) if nearest_end_m else None,
+                "p95": float(np.percentile(nearest_end_m, 95)) if nearest_end_m else None,
+            },
+        },
         "match_ms_median": {name: float(np.median(v)) if v else None for name, v in match_ms.items()},
-        "interior_error_m": {name: {j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
-                                    for j, e in v.items() if e} for name, v in interior_m.items()},
+        "interior_error_m": {
+            name: {
+                j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
+                for j, e in v.items()
+                if e
+            }
+            for name, v in interior_m.items()
+        },
         "wall_s": time.perf_counter() - start,
         "frames": frames_out,
     }
@@ -247,9 +305,13 @@ def _summary(c: Counter) -> dict:
         return c[k] / d if d else float("nan")
 
     return {
-        "frames": n, "correct_lr": c["correct_lr"], "correct_any_side": c["correct_any_side"],
-        "share_lr": share("correct_lr", n), "share_any_side": share("correct_any_side", n),
-        "reachable": reach, "share_reachable": share("reachable", n),
+        "frames": n,
+        "correct_lr": c["correct_lr"],
+        "correct_any_side": c["correct_any_side"],
+        "share_lr": share("correct_lr", n),
+        "share_any_side": share("correct_any_side", n),
+        "reachable": reach,
+        "share_reachable": share("reachable", n),
         "reachable_share_lr": share("reachable_correct_lr", reach),
         "reachable_share_any_side": share("reachable_correct_any_side", reach),
         "head_switched": c["head_switched"],
@@ -262,14 +324,18 @@ def _summary(c: Counter) -> dict:
 
 def table(result: dict, method: str = "default") -> str:
     """A Markdown table of one method's figures per sequence and in total."""
-    lines = ["| sequence | frames | all five, L/R | all five, any side | reachable | among reachable: L/R | any side | statuses |",
-             "|---|---:|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        "| sequence | frames | all five, L/R | all five, any side | reachable | among reachable: L/R | any side | statuses |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
     rows = [(s, v[method]) for s, v in result["sequences"].items()] + [("**total**", result["total"][method])]
     for name, r in rows:
         status = ", ".join(f"{k} {v}" for k, v in r["status"].items())
-        lines.append(f"| {name} | {r['frames']} | {r['share_lr']:.1%} | {r['share_any_side']:.1%} | "
-                     f"{r['reachable']} ({r['share_reachable']:.0%}) | {r['reachable_share_lr']:.1%} | "
-                     f"{r['reachable_share_any_side']:.1%} | {status} |")
+        lines.append(
+            f"| {name} | {r['frames']} | {r['share_lr']:.1%} | {r['share_any_side']:.1%} | "
+            f"{r['reachable']} ({r['share_reachable']:.0%}) | {r['reachable_share_lr']:.1%} | "
+            f"{r['reachable_share_any_side']:.1%} | {status} |"
+        )
     return "\n".join(lines)
 
 
@@ -291,19 +357,40 @@ def main(argv=None) -> int:
     parser.add_argument("--step", type=int, default=100, help="evaluate every STEP-th frame (default 100)")
     parser.add_argument("--sequences", nargs="*", help="sequence names (default: the Table 1 sequences present)")
     parser.add_argument("--cmu-dir", help="the CMU folder (default: jaxskel.datasets.cmu_dir())")
-    parser.add_argument("--prune", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes, rise_weight, "
-                             "upper_body); repeatable")
-    parser.add_argument("--offset", type=int, default=0,
-                        help="start at this frame (default 0): --step 20 --offset 10 gives frames none of the "
-                             "--step 20 (or 100) run has, to check a choice made on those on other frames")
-    parser.add_argument("--grid", type=int, nargs=3, metavar=("X", "Y", "Z"),
-                        help="the fine grid's shape in voxels, carved alone (default: the paper's 96 96 128, and "
-                             "the pipeline's fallback grid for the frames it cuts)")
-    parser.add_argument("--no-fallback", action="store_true",
-                        help="carve on the paper's grid alone, without the fallback grid for the frames it cuts")
-    parser.add_argument("--cameras", type=int, metavar="N",
-                        help="cameras in the ring rig (default: the config's 10, as in configs/table1.yaml)")
+    parser.add_argument(
+        "--prune",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a prune_graph parameter (prune_factor, min_length, min_end_nodes, rise_weight, "
+        "upper_body); repeatable",
+    )
+    parser.add_argument(
+        "--offset",
+        type=int,
+        default=0,
+        help="start at this frame (default 0): --step 20 --offset 10 gives frames none of the "
+        "--step 20 (or 100) run has, to check a choice made on those on other frames",
+    )
+    parser.add_argument(
+        "--grid",
+        type=int,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="the fine grid's shape in voxels, carved alone (default: the paper's 96 96 128, and "
+        "the pipeline's fallback grid for the frames it cuts)",
+    )
+    parser.add_argument(
+        "--no-fallback",
+        action="store_true",
+        help="carve on the paper's grid alone, without the fallback grid for the frames it cuts",
+    )
+    parser.add_argument(
+        "--cameras",
+        type=int,
+        metavar="N",
+        help="cameras in the ring rig (default: the config's 10, as in configs/table1.yaml)",
+    )
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
     args = parser.parse_args(argv)
     if args.cameras is not None and args.cameras < 1:
@@ -317,32 +404,53 @@ def main(argv=None) -> int:
     from jaxskel.errors import ConfigError
 
     try:
-        result = run(args.step, args.sequences, args.cmu_dir, _prune_overrides(args.prune), grid_shape=args.grid, offset=args.offset,
-                     fallback=not args.no_fallback, n_cameras=args.cameras)
+        result = run(
+            args.step,
+            args.sequences,
+            args.cmu_dir,
+            _prune_overrides(args.prune),
+            grid_shape=args.grid,
+            offset=args.offset,
+            fallback=not args.no_fallback,
+            n_cameras=args.cameras,
+        )
     except ConfigError as err:
         parser.error(f"--prune: {err}")
     for method in result["total"]:
-        print(f"\n{method} ({result['definition']['methods'][method]}), match median "
-              f"{result['match_ms_median'][method]:.2f} ms/frame")
+        print(
+            f"\n{method} ({result['definition']['methods'][method]}), match median "
+            f"{result['match_ms_median'][method]:.2f} ms/frame"
+        )
         print(table(result, method))
         inner = result["interior_error_m"][method]
         if inner:
-            print("eq. 6 nodes where all five are right: " + ", ".join(
-                f"{j} median {100 * v['median']:.1f} cm (90 % {100 * v['p90']:.1f} cm)" for j, v in inner.items()))
+            print(
+                "eq. 6 nodes where all five are right: "
+                + ", ".join(
+                    f"{j} median {100 * v['median']:.1f} cm (90 % {100 * v['p90']:.1f} cm)" for j, v in inner.items()
+                )
+            )
         total = result["total"][method]
-        print(f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
-              "frames without an end node within 10 cm of: " + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items()))
+        print(
+            f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
+            "frames without an end node within 10 cm of: "
+            + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items())
+        )
     quality = result["graph_quality"]
     near = quality["nearest_end_node_m"]
     if near["median"] is not None:
-        print(f"\ngraphs with exactly five end nodes: {quality['five_end_nodes']} of {quality['frames']}; a true head, "
-              f"hand or foot to the nearest end node: median {100 * near['median']:.1f} cm, 95th percentile "
-              f"{100 * near['p95']:.1f} cm")
+        print(
+            f"\ngraphs with exactly five end nodes: {quality['five_end_nodes']} of {quality['frames']}; a true head, "
+            f"hand or foot to the nearest end node: median {100 * near['median']:.1f} cm, 95th percentile "
+            f"{100 * near['p95']:.1f} cm"
+        )
     before = quality["reachable_before_pruning"]
-    print(f"reachable before pruning (the scooped graph has an end node within 10 cm of all five): {before['frames']} "
-          f"of {quality['frames']} ({before['share']:.1%}); frames without one near: "
-          + ", ".join(f"{j} {v}" for j, v in before["unreachable"].items())
-          + f"; in the scooped or the pruned graph (its head at the crown): {before['either_graph']}")
+    print(
+        f"reachable before pruning (the scooped graph has an end node within 10 cm of all five): {before['frames']} "
+        f"of {quality['frames']} ({before['share']:.1%}); frames without one near: "
+        + ", ".join(f"{j} {v}" for j, v in before["unreachable"].items())
+        + f"; in the scooped or the pruned graph (its head at the crown): {before['either_graph']}"
+    )
     print(f"frames carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

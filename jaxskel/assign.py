@@ -19,7 +19,8 @@ and assigns them by the Hungarian algorithm. Two additions, each switchable in
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -71,22 +72,21 @@ class HeadHypotheses(NamedTuple):
 
     costs: Float[Array, "K N 5"]
     resized_costs: Float[Array, "N 5"]
-    null_costs: Float[Array, "5"]
-    resized_null_costs: Float[Array, "5"]
-    scales: Float[Array, "K"]
+    null_costs: Float[Array, 5]
+    resized_null_costs: Float[Array, 5]
+    scales: Float[Array, K]
     orders: Int[Array, "K N"]
-    end_nodes: Int[Array, "N"]
+    end_nodes: Int[Array, N]
     end_matrix: Float[Array, "N N"]
-    head_distances: Float[Array, "5"]
+    head_distances: Float[Array, 5]
     count: Int[Array, ""]
     num_end_nodes: Int[Array, ""]
     valid: Bool[Array, ""]
 
 
-@functools.partial(jax.jit, static_argnames=("max_end_nodes", "head_candidates", "root_always_end", "normalize_scale",
-                                             "cost"))
-
-
+@functools.partial(
+    jax.jit, static_argnames=("max_end_nodes", "head_candidates", "root_always_end", "normalize_scale", "cost")
+)
 def head_hypotheses(
     graph: PaddedGraph,
     template: TemplateDescriptors,
@@ -94,7 +94,7 @@ def head_hypotheses(
     head_candidates: int,
     root_always_end: bool,
     normalize_scale: bool,
-    scale_bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"],
+    scale_bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, 2],
     cost: str | Callable,
     cost_param: float | Float[ArrayLike, ""],
     gamma: float | Float[ArrayLike, ""] | None,
@@ -146,9 +146,18 @@ def head_hypotheses(
     costs = jnp.zeros_like(costs).at[jnp.arange(costs.shape[0])[:, None], order_all].set(costs)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     hypotheses = HeadHypotheses(
-        costs=costs[:n_hyp], resized_costs=costs[-1], null_costs=null[0], resized_null_costs=null[-1],
-        scales=scales.astype(jnp.float32), orders=order, end_nodes=geo.end_nodes, end_matrix=geo.end_matrix,
-        head_distances=template.distances[0], count=geo.count, num_end_nodes=geo.num_end_nodes, valid=geo.valid,
+        costs=costs[:n_hyp],
+        resized_costs=costs[-1],
+        null_costs=null[0],
+        resized_null_costs=null[-1],
+        scales=scales.astype(jnp.float32),
+        orders=order,
+        end_nodes=geo.end_nodes,
+        end_matrix=geo.end_matrix,
+        head_distances=template.distances[0],
+        count=geo.count,
+        num_end_nodes=geo.num_end_nodes,
+        valid=geo.valid,
     )
     # The graph's positions and mask come back as device arrays for the sides stage (cheaper than
     # copying the host's arrays again).
@@ -163,7 +172,7 @@ class ResizedCosts(NamedTuple):
     ``count`` and wherever not finite; ``null_costs`` (5,)."""
 
     costs: Float[Array, "N 5"]
-    null_costs: Float[Array, "5"]
+    null_costs: Float[Array, 5]
 
 
 @functools.partial(jax.jit, static_argnames=("cost",))
@@ -248,13 +257,13 @@ def reject(costs, assign, null_costs, reject_ratio, end_depths, head_distances, 
 def assign_end_nodes(
     costs: Float[np.ndarray, "N 5"],
     count: int,
-    null_costs: Float[np.ndarray, "5"] | None = None,
+    null_costs: Float[np.ndarray, 5] | None = None,
     reject_ratio: float | None = None,
     head_row: int | None = None,
-    end_depths: Float[np.ndarray, "N"] | None = None,
-    head_distances: Float[np.ndarray, "5"] | None = None,
+    end_depths: Float[np.ndarray, N] | None = None,
+    head_distances: Float[np.ndarray, 5] | None = None,
     reject_depth: float | None = None,
-) -> tuple[Int[np.ndarray, "5"], Bool[np.ndarray, "5"]]:
+) -> tuple[Int[np.ndarray, 5], Bool[np.ndarray, 5]]:
     """Hungarian assignment of the first ``count`` rows of ``costs`` to the five END_JOINTS.
 
     Returns ``assign`` (5,): for each END_JOINT, the row (end-node slot) it got, -1 when none; and
@@ -283,7 +292,7 @@ def assign_end_nodes(
     return assign, rejected
 
 
-def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None, root_is_head: bool = True) -> int:
+def choose_head(totals: Float[np.ndarray, K], switch_ratio: float | None, root_is_head: bool = True) -> int:
     """Which head hypothesis to keep from the summed match costs ``totals`` (hypothesis 0 = the root).
 
     The root stays the head unless another hypothesis costs less than ``switch_ratio`` times the
@@ -303,8 +312,9 @@ def choose_head(totals: Float[np.ndarray, "K"], switch_ratio: float | None, root
     return best
 
 
-def assign_hypotheses(costs: Float[np.ndarray, "K n 5"], count: int, head_is_root: bool
-                      ) -> tuple[list[Int[np.ndarray, "5"]], Float[np.ndarray, "K"]]:
+def assign_hypotheses(
+    costs: Float[np.ndarray, "K n 5"], count: int, head_is_root: bool
+) -> tuple[list[Int[np.ndarray, 5]], Float[np.ndarray, K]]:
     """Eq. 4's assignment for each head hypothesis (NumPy/SciPy).
 
     Arguments:
@@ -337,5 +347,10 @@ def root_may_be_head(root_fill: float | np.floating | None, min_head_fill: float
     (raised arms pressed against it take in its voxels), and the root keeps the head so that the
     other end nodes keep their limbs.
     """
-    return (root_fill is None or min_head_fill is None or not np.isfinite(root_fill)
-            or root_fill >= min_head_fill or count < len(END_JOINTS))
+    return (
+        root_fill is None
+        or min_head_fill is None
+        or not np.isfinite(root_fill)
+        or root_fill >= min_head_fill
+        or count < len(END_JOINTS)
+    )

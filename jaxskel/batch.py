@@ -111,7 +111,9 @@ def sequence_rig(config: ExperimentConfig, positions: np.ndarray):
     root_xy = positions[:, 0, :2]
     center = (root_xy.min(0) + root_xy.max(0)) / 2
     reach = float(np.max(np.linalg.norm(root_xy - center, axis=1))) if len(root_xy) else 0.0
-    radius = rc.radius if rc.radius is not None else camera.RING_RADIUS * max(1.0, (reach + RING_REACH) / (2 * RING_REACH))
+    radius = (
+        rc.radius if rc.radius is not None else camera.RING_RADIUS * max(1.0, (reach + RING_REACH) / (2 * RING_REACH))
+    )
     kwargs = dict(n_cameras=rc.n_cameras, radius=radius, width=rc.width, height=rc.height, center_xy=tuple(center))
     target = (float(center[0]), float(center[1]), camera.RING_TARGET[2])
     if rc.heights is not None:
@@ -127,7 +129,9 @@ def pipeline_options(config: ExperimentConfig):
     from jaxskel.config import STAGE_SECTIONS
 
     return pipeline.PipelineOptions(
-        grid_shape=config.grid.shape, voxel_size=config.grid.voxel_size, fallback_grid_shape=config.grid.fallback_shape,
+        grid_shape=config.grid.shape,
+        voxel_size=config.grid.voxel_size,
+        fallback_grid_shape=config.grid.fallback_shape,
         **{name: getattr(config, name) for name in STAGE_SECTIONS},
     )
 
@@ -136,8 +140,9 @@ def _estimator(config: ExperimentConfig, sequence: str):
     """(estimator, rig, positions, names) of a sequence under ``config``: one compiled estimator per
     process for the sequence it is working on (a sequence compiles once)."""
     data = config.data
-    return _sequence_estimator(data.source, data.cmu_dir, data.builtin_seconds, sequence, config.rig,
-                               pipeline_options(config))
+    return _sequence_estimator(
+        data.source, data.cmu_dir, data.builtin_seconds, sequence, config.rig, pipeline_options(config)
+    )
 
 
 @functools.lru_cache(maxsize=1)  # one sequence at a time per worker keeps memory flat
@@ -184,8 +189,9 @@ def process_chunk(chunk: Chunk) -> dict:
         grids.append("")
         try:
             silhouettes = render.render_silhouettes(rig, positions[frame], names)
-            silhouettes = noise.corrupt_silhouettes(silhouettes, chunk.config.noise, rig, positions[frame], names,
-                                                    key=(chunk.sequence, frame))
+            silhouettes = noise.corrupt_silhouettes(
+                silhouettes, chunk.config.noise, rig, positions[frame], names, key=(chunk.sequence, frame)
+            )
             result = estimator(silhouettes)
             status.append(result.status)
             if result.grid is not None:  # the fallback grid's shape where the first grid cut the hull
@@ -268,8 +274,13 @@ def frames_table(sequence: str, parts: list[dict], frames: Iterable[int] | None 
             if int(frame) in rows or (wanted is not None and int(frame) not in wanted):
                 continue
             ok = bool(np.all(np.isfinite(part["estimate"][k])))
-            row = {"sequence": sequence, "frame": int(frame), "status": str(part["status"][k]), "ok": int(ok),
-                   "grid": str(part["grid"][k]) if "grid" in part else ""}
+            row = {
+                "sequence": sequence,
+                "frame": int(frame),
+                "status": str(part["status"][k]),
+                "ok": int(ok),
+                "grid": str(part["grid"][k]) if "grid" in part else "",
+            }
             for j, joint in enumerate(JOINTS):
                 row[f"err_{joint}"] = float(errors[k, j])
                 for a, axis in enumerate("xyz"):
@@ -310,13 +321,16 @@ def read_frames_csv(path: Path) -> dict:
 # Running
 
 
-def plan(config: ExperimentConfig, chunk_frames: int = DEFAULT_CHUNK_FRAMES,
-         done: dict[str, set[int]] | None = None) -> dict[str, list[Chunk]]:
+def plan(
+    config: ExperimentConfig, chunk_frames: int = DEFAULT_CHUNK_FRAMES, done: dict[str, set[int]] | None = None
+) -> dict[str, list[Chunk]]:
     """Chunks of every sequence of the run, of the evaluated frames not in ``done[sequence]``."""
     chunks = {}
     for sequence, frames in evaluated_by_sequence(config).items():
         left = [f for f in frames if f not in (done or {}).get(sequence, ())]
-        chunks[sequence] = [Chunk(config, sequence, tuple(left[i:i + chunk_frames])) for i in range(0, len(left), chunk_frames)]
+        chunks[sequence] = [
+            Chunk(config, sequence, tuple(left[i : i + chunk_frames])) for i in range(0, len(left), chunk_frames)
+        ]
     return chunks
 
 
@@ -347,14 +361,16 @@ def _executor(workers: int | None, scheduler: str | None):
     # spawn, not fork: JAX's runtime is multithreaded and does not survive a fork.
     context = multiprocessing.get_context("spawn")
     frames = context.Queue()
-    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init,
-                                                  initargs=(context.Value("i", 0), frames))
+    pool = concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_worker_init, initargs=(context.Value("i", 0), frames)
+    )
 
     def run_many(fn, items, on_frame=None):
         pending = {pool.submit(fn, item) for item in items}
         while pending:
-            finished, pending = concurrent.futures.wait(pending, timeout=0.25,
-                                                        return_when=concurrent.futures.FIRST_COMPLETED)
+            finished, pending = concurrent.futures.wait(
+                pending, timeout=0.25, return_when=concurrent.futures.FIRST_COMPLETED
+            )
             _drain(frames, on_frame)
             for future in finished:
                 yield future.result()
@@ -391,8 +407,9 @@ def _dask_executor(workers: int | None, scheduler: str):
     from distributed import Client, LocalCluster, as_completed
 
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True, dashboard_address=None
+        )
         client = Client(cluster)
     else:
         cluster, client = None, Client(scheduler)
@@ -430,9 +447,15 @@ def _save_result(out: Path, result: dict) -> str:
     return seq
 
 
-def run_batch(config: ExperimentConfig, out: Path, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True, chunk_frames: int = DEFAULT_CHUNK_FRAMES,
-              on_chunk: Callable[[str], None] | None = None) -> dict[str, dict]:
+def run_batch(
+    config: ExperimentConfig,
+    out: Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    on_chunk: Callable[[str], None] | None = None,
+) -> dict[str, dict]:
     """Evaluate every sequence of ``config`` into ``out``, resuming; returns each sequence's frame arrays.
 
     With ``progress``: a line saying how many frames an earlier run left on disk (when it left
@@ -447,8 +470,17 @@ def run_batch(config: ExperimentConfig, out: Path, workers: int | None = None, s
     if progress and reused:
         print(f"resuming: {reused} of {total} frames already done in {out}", flush=True)
     if todo:
-        _run_chunks(config, out, todo, evaluated, done, workers, scheduler, on_chunk,
-                    bar=_progress_bar(config, total, reused) if progress else None)
+        _run_chunks(
+            config,
+            out,
+            todo,
+            evaluated,
+            done,
+            workers,
+            scheduler,
+            on_chunk,
+            bar=_progress_bar(config, total, reused) if progress else None,
+        )
     for sequence, frames in evaluated.items():
         _finish_sequence(out, sequence, frames, done[sequence])
     missing = [s for s in evaluated if not (out / "frames" / f"{s}.csv").is_file()]
@@ -511,6 +543,10 @@ def _finish_sequence(out: Path, sequence: str, frames: tuple[int, ...], done: se
 
 
 def median_timing(per_sequence: dict[str, dict]) -> dict[str, float]:
-    times = np.concatenate([s["times_ms"] for s in per_sequence.values()]) if per_sequence else np.zeros((0, len(STAGES)))
-    return {stage: (float(np.nanmedian(times[:, k])) if np.isfinite(times[:, k]).any() else math.nan)
-            for k, stage in enumerate(STAGES)}
+    times = (
+        np.concatenate([s["times_ms"] for s in per_sequence.values()]) if per_sequence else np.zeros((0, len(STAGES)))
+    )
+    return {
+        stage: (float(np.nanmedian(times[:, k])) if np.isfinite(times[:, k]).any() else math.nan)
+        for k, stage in enumerate(STAGES)
+    }

@@ -45,24 +45,55 @@ from jaxskel.errors import InputError, describe_array
 
 # Parts in the order body_parts returns them.
 PART_NAMES: tuple[str, ...] = (
-    "head", "neck", "torso",
-    "upperarm_l", "forearm_l", "hand_l", "upperarm_r", "forearm_r", "hand_r",
-    "thigh_l", "shin_l", "foot_l", "thigh_r", "shin_r", "foot_r",
+    "head",
+    "neck",
+    "torso",
+    "upperarm_l",
+    "forearm_l",
+    "hand_l",
+    "upperarm_r",
+    "forearm_r",
+    "hand_r",
+    "thigh_l",
+    "shin_l",
+    "foot_l",
+    "thigh_r",
+    "shin_r",
+    "foot_r",
 )
 
 # Point names every frame must have; the optional ones below have fallbacks.
 REQUIRED_POINTS: tuple[str, ...] = (
-    "root", "lhipjoint", "rhipjoint", "lfemur", "rfemur", "ltibia", "rtibia", "lfoot", "rfoot",
-    "lowerback", "upperback", "thorax", "head", "lclavicle", "rclavicle", "lhumerus", "rhumerus",
-    "lradius", "rradius",
+    "root",
+    "lhipjoint",
+    "rhipjoint",
+    "lfemur",
+    "rfemur",
+    "ltibia",
+    "rtibia",
+    "lfoot",
+    "rfoot",
+    "lowerback",
+    "upperback",
+    "thorax",
+    "head",
+    "lclavicle",
+    "rclavicle",
+    "lhumerus",
+    "rhumerus",
+    "lradius",
+    "rradius",
 )
 # Where an optional point is missing, the first present name of its list stands in.
 _FALLBACKS = {
     "upperneck": ("upperneck", "lowerneck", "thorax"),
     "lowerneck": ("lowerneck", "thorax"),
-    "lfingers": ("lfingers", "lhand", "lwrist"), "rfingers": ("rfingers", "rhand", "rwrist"),
-    "lwrist": ("lwrist", "lhand", "lfingers"), "rwrist": ("rwrist", "rhand", "rfingers"),
-    "ltoes": ("ltoes", "lfoot"), "rtoes": ("rtoes", "rfoot"),
+    "lfingers": ("lfingers", "lhand", "lwrist"),
+    "rfingers": ("rfingers", "rhand", "rwrist"),
+    "lwrist": ("lwrist", "lhand", "lfingers"),
+    "rwrist": ("rwrist", "rhand", "rfingers"),
+    "ltoes": ("ltoes", "lfoot"),
+    "rtoes": ("rtoes", "rfoot"),
 }
 
 
@@ -138,16 +169,22 @@ def _point_table(positions, names) -> dict[str, np.ndarray]:
     if positions.ndim != 2 or positions.shape[1] != 3:
         raise InputError(f"positions: expected one frame of points (P, 3), got {describe_array(positions)}")
     if not np.issubdtype(positions.dtype, np.floating) or not np.all(np.isfinite(positions)):
-        raise InputError(f"positions: expected finite floats in metres, got {describe_array(positions)} with non-finite values")
+        raise InputError(
+            f"positions: expected finite floats in metres, got {describe_array(positions)} with non-finite values"
+        )
     names = tuple(names)
     if len(names) != len(positions):
         raise InputError(f"names: expected one name per point ({len(positions)}), got {len(names)}")
     if len(set(names)) != len(names):
-        raise InputError(f"names: expected unique names, got duplicates {sorted({n for n in names if names.count(n) > 1})}")
+        raise InputError(
+            f"names: expected unique names, got duplicates {sorted({n for n in names if names.count(n) > 1})}"
+        )
     table = dict(zip(names, positions.astype(np.float64)))
     missing = [n for n in REQUIRED_POINTS if n not in table]
     if missing:
-        raise InputError(f"names: expected the CMU bone points {list(REQUIRED_POINTS)}, missing {missing} (got {list(names)})")
+        raise InputError(
+            f"names: expected the CMU bone points {list(REQUIRED_POINTS)}, missing {missing} (got {list(names)})"
+        )
     for wanted, options in _FALLBACKS.items():
         present = [o for o in options if o in table]
         if not present:
@@ -176,8 +213,12 @@ def _scale(p, shape) -> float:
     chain = (
         (d("lfemur", "lhipjoint") + d("rfemur", "rhipjoint")) / 2
         + (d("ltibia", "lfemur") + d("rtibia", "rfemur")) / 2
-        + d("lowerback", "root") + d("upperback", "lowerback") + d("thorax", "upperback")
-        + d("lowerneck", "thorax") + d("upperneck", "lowerneck") + d("head", "upperneck")
+        + d("lowerback", "root")
+        + d("upperback", "lowerback")
+        + d("thorax", "upperback")
+        + d("lowerneck", "thorax")
+        + d("upperneck", "lowerneck")
+        + d("head", "upperneck")
     )
     # Rounded so that every frame of a subject gets bit-identical radii (the capsule cache below
     # relies on it); 1e-9 is far below any geometric tolerance.
@@ -203,18 +244,30 @@ def part_spheres(
     parts["neck"] = ([p["lowerneck"], p["upperneck"]], [shape.neck_radius * s] * 2)
 
     up = _unit(p["thorax"] - p["root"], "spine root -> thorax")
+
     def lateral(left, right):  # noqa: E306
         v = p[left] - p[right]
         return _unit(v - (v @ up) * up, f"left-right axis {right} -> {left}")
+
     hips_lat, shoulders_lat = lateral("lhipjoint", "rhipjoint"), lateral("lclavicle", "rclavicle")
     waist_w, chest_w = shape.waist_half_width * s, shape.chest_half_width * s
     parts["torso"] = (
-        [p["lhipjoint"], p["rhipjoint"],
-         p["lowerback"] + waist_w * hips_lat, p["lowerback"] - waist_w * hips_lat,
-         p["upperback"] + chest_w * shoulders_lat, p["upperback"] - chest_w * shoulders_lat,
-         p["thorax"], p["lclavicle"], p["rclavicle"]],
-        [shape.hip_radius * s] * 2 + [shape.waist_radius * s] * 2 + [shape.chest_radius * s] * 2
-        + [shape.neck_base_radius * s] + [shape.shoulder_radius * s] * 2,
+        [
+            p["lhipjoint"],
+            p["rhipjoint"],
+            p["lowerback"] + waist_w * hips_lat,
+            p["lowerback"] - waist_w * hips_lat,
+            p["upperback"] + chest_w * shoulders_lat,
+            p["upperback"] - chest_w * shoulders_lat,
+            p["thorax"],
+            p["lclavicle"],
+            p["rclavicle"],
+        ],
+        [shape.hip_radius * s] * 2
+        + [shape.waist_radius * s] * 2
+        + [shape.chest_radius * s] * 2
+        + [shape.neck_base_radius * s]
+        + [shape.shoulder_radius * s] * 2,
     )
     for side in "lr":
         sh, el, wr = p[f"{side}clavicle"], p[f"{side}humerus"], p[f"{side}radius"]
@@ -234,10 +287,15 @@ def part_spheres(
             [ankle, p[f"{side}foot"], reaching(f"{side}toes", f"{side}tibia", r_toe)],
             [shape.ankle_radius * s, shape.ball_radius * s, r_toe],
         )
-    return {name: (np.array(parts[name][0], dtype=np.float64), np.array(parts[name][1], dtype=np.float64)) for name in PART_NAMES}
+    return {
+        name: (np.array(parts[name][0], dtype=np.float64), np.array(parts[name][1], dtype=np.float64))
+        for name in PART_NAMES
+    }
 
 
-def sphere_points(centres: Float[np.ndarray, "K 3"], radii: Float[np.ndarray, "K"], subdivisions: int = 2) -> Float[np.ndarray, "N 3"]:
+def sphere_points(
+    centres: Float[np.ndarray, "K 3"], radii: Float[np.ndarray, K], subdivisions: int = 2
+) -> Float[np.ndarray, "N 3"]:
     """The icosphere vertices of all spheres (world-aligned icospheres), stacked."""
     return (centres[:, None, :] + radii[:, None, None] * unit_sphere(subdivisions)[None]).reshape(-1, 3)
 
@@ -317,7 +375,9 @@ def body_part_points(
     return {name: _part_points(c, r, shape.sphere_subdivisions) for name, (c, r) in spheres.items()}
 
 
-def body_polytopes(positions: Float[np.ndarray, "P 3"], names: Sequence[str], shape: BodyShape = BodyShape()) -> list[Polytope]:
+def body_polytopes(
+    positions: Float[np.ndarray, "P 3"], names: Sequence[str], shape: BodyShape = BodyShape()
+) -> list[Polytope]:
     """The convex parts (:data:`PART_NAMES` order) as :class:`Polytope` s, the hulls of :func:`body_part_points`.
 
     Two-sphere parts are rigid copies of a cached hull (computed once per subject and radii), the
@@ -330,8 +390,14 @@ def body_polytopes(positions: Float[np.ndarray, "P 3"], names: Sequence[str], sh
             canonical = _canonical_capsule((float(radii[0]), float(radii[1])), length, shape.sphere_subdivisions)
             normals = canonical.planes[:, :3] @ rotation.T
             offsets = canonical.planes[:, 3] - normals @ centres[0]
-            result.append(Polytope(canonical.vertices @ rotation.T + centres[0], canonical.faces, canonical.neighbors,
-                                   np.concatenate([normals, offsets[:, None]], axis=1)))
+            result.append(
+                Polytope(
+                    canonical.vertices @ rotation.T + centres[0],
+                    canonical.faces,
+                    canonical.neighbors,
+                    np.concatenate([normals, offsets[:, None]], axis=1),
+                )
+            )
         else:
             result.append(polytope(sphere_points(centres, radii, shape.sphere_subdivisions)))
     return result
@@ -359,14 +425,20 @@ def union_mesh(parts: Sequence[Polytope]):
     import trimesh
 
     solids = [
-        manifold3d.Manifold(manifold3d.Mesh64(
-            vert_properties=np.ascontiguousarray(part.vertices, dtype=np.float64),
-            tri_verts=np.ascontiguousarray(part.faces, dtype=np.uint64),
-        ))
+        manifold3d.Manifold(
+            manifold3d.Mesh64(
+                vert_properties=np.ascontiguousarray(part.vertices, dtype=np.float64),
+                tri_verts=np.ascontiguousarray(part.faces, dtype=np.uint64),
+            )
+        )
         for part in parts
     ]
     union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).to_mesh64()
-    return trimesh.Trimesh(vertices=np.asarray(union.vert_properties)[:, :3], faces=np.asarray(union.tri_verts, dtype=np.int64), process=False)
+    return trimesh.Trimesh(
+        vertices=np.asarray(union.vert_properties)[:, :3],
+        faces=np.asarray(union.tri_verts, dtype=np.int64),
+        process=False,
+    )
 
 
 def body_mesh(positions: Float[np.ndarray, "P 3"], names: Sequence[str], shape: BodyShape = BodyShape()):

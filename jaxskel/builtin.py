@@ -90,7 +90,10 @@ def builtin_motion(seconds: float | int = 4.0, fps: float | int = 120.0) -> Moti
     sole = []
     for s in "lr":
         heel_drop = rest[index[f"{s}tibia"], 2] - rest[index[f"{s}foot"], 2]
-        sole += [positions[:, index[f"{s}tibia"], 2] - heel_drop,
-                 positions[:, index[f"{s}foot"], 2], positions[:, index[f"{s}toes"], 2]]
+        sole += [
+            positions[:, index[f"{s}tibia"], 2] - heel_drop,
+            positions[:, index[f"{s}foot"], 2],
+            positions[:, index[f"{s}toes"], 2],
+        ]
     values[:, column[("root", "ty")]] = SOLE_CLEARANCE - np.min(sole, axis=0)
     return Motion(values, skeleton.channels, float(fps), path=None)

@@ -60,7 +60,9 @@ def _read_text(path: Path, what: str) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as error:
         line = data.count(b"\n", 0, error.start) + 1
-        raise ParseError(path, f"expected UTF-8 text, got the byte 0x{data[error.start]:02x} ({error.reason})", line) from None
+        raise ParseError(
+            path, f"expected UTF-8 text, got the byte 0x{data[error.start]:02x} ({error.reason})", line
+        ) from None
 
 
 def save_rig(rig: Rig, path: str | Path) -> Path:
@@ -103,11 +105,17 @@ def load_rig(path: str | Path) -> Rig:
         document = yaml.safe_load(text)
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
-        raise ParseError(path, f"invalid YAML: {getattr(error, 'problem', error)}", None if mark is None else mark.line + 1) from error
+        raise ParseError(
+            path, f"invalid YAML: {getattr(error, 'problem', error)}", None if mark is None else mark.line + 1
+        ) from error
     top, entry_lines = _rig_lines(text)
     if not isinstance(document, dict) or document.get("format") != RIG_FORMAT:
-        raise ParseError(path, f"expected a mapping with format: {RIG_FORMAT}, got {type(document).__name__}"
-                         + ("" if not isinstance(document, dict) else f" with format {document.get('format')!r}"), top.get("format"))
+        raise ParseError(
+            path,
+            f"expected a mapping with format: {RIG_FORMAT}, got {type(document).__name__}"
+            + ("" if not isinstance(document, dict) else f" with format {document.get('format')!r}"),
+            top.get("format"),
+        )
     if document.get("version") != RIG_VERSION:
         raise ParseError(path, f"expected version {RIG_VERSION}, got {document.get('version')!r}", top.get("version"))
     if document.get("units", "metres") != "metres":
@@ -128,22 +136,38 @@ def load_rig(path: str | Path) -> Rig:
             try:
                 fields[key] = np.array(entry.get(key, [0.0] * 5), dtype=np.float64)
             except (TypeError, ValueError):
-                raise ParseError(path, f"cameras[{i}].{key}: expected an array of numbers, got {repr(entry[key])[:120]}", lines.get(key, lines.get(None))) from None
+                raise ParseError(
+                    path,
+                    f"cameras[{i}].{key}: expected an array of numbers, got {repr(entry[key])[:120]}",
+                    lines.get(key, lines.get(None)),
+                ) from None
         for key in ("width", "height"):
             value = entry[key]
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ParseError(path, f"cameras[{i}].{key}: expected a positive integer number of pixels, got {value!r}", lines.get(key, lines.get(None)))
+                raise ParseError(
+                    path,
+                    f"cameras[{i}].{key}: expected a positive integer number of pixels, got {value!r}",
+                    lines.get(key, lines.get(None)),
+                )
             fields[key] = value
         try:
             cameras.append(Camera(name=str(entry["name"]), **fields))
         except InputError as error:
             field = re.search(r"'\.(\w+):", str(error))  # Camera's messages read "Camera 'name'.field: ..."
-            raise ParseError(path, f"cameras[{i}]: {error}", lines.get(field and field.group(1), lines.get(None))) from error
+            raise ParseError(
+                path, f"cameras[{i}]: {error}", lines.get(field and field.group(1), lines.get(None))
+            ) from error
     try:
         return Rig(tuple(cameras))
     except InputError as error:
-        odd = next((i for i, c in enumerate(cameras) if (c.width, c.height) != (cameras[0].width, cameras[0].height)), None)
-        line = None if odd is None or odd >= len(entry_lines) else entry_lines[odd].get("width", entry_lines[odd].get(None))
+        odd = next(
+            (i for i, c in enumerate(cameras) if (c.width, c.height) != (cameras[0].width, cameras[0].height)), None
+        )
+        line = (
+            None
+            if odd is None or odd >= len(entry_lines)
+            else entry_lines[odd].get("width", entry_lines[odd].get(None))
+        )
         raise ParseError(path, str(error), line) from error
 
 
@@ -182,7 +206,7 @@ _HEIGHT_NODES = ("image_height", "imageheight", "height")
 _SIZE_NODES = ("image_size", "imagesize", "size", "resolution")
 
 
-def rodrigues(rvec: Float[np.ndarray, "3"]) -> Float[np.ndarray, "3 3"]:
+def rodrigues(rvec: Float[np.ndarray, 3]) -> Float[np.ndarray, "3 3"]:
     """Rotation matrix of a Rodrigues (axis times angle, radians) vector, as OpenCV's ``cv::Rodrigues``."""
     rvec = np.asarray(rvec, dtype=np.float64)
     with np.errstate(over="ignore"):
@@ -231,7 +255,9 @@ def _read_node(root: ET.Element, tag: str, path: Path, text: str, required: bool
         if rows <= 0 or cols <= 0:
             raise ParseError(path, f"<{node.tag}>: expected positive <rows> and <cols>, got {rows}x{cols}", line)
         if values.size != rows * cols:
-            raise ParseError(path, f"<{node.tag}>: expected {rows}x{cols} = {rows * cols} numbers, got {values.size}", line)
+            raise ParseError(
+                path, f"<{node.tag}>: expected {rows}x{cols} = {rows * cols} numbers, got {values.size}", line
+            )
         values = values.reshape(rows, cols)
     if not np.all(np.isfinite(values)):
         raise ParseError(path, f"<{node.tag}>: expected finite numbers, got {values.ravel().tolist()}", line)
@@ -262,7 +288,9 @@ def _image_size_from_xml(root: ET.Element, path: Path, text: str) -> tuple[int, 
             raise ValueError(f"expected two numbers, got {len(raw)}")
     except ValueError as error:
         node = size if size is not None else (width if width is not None else height)
-        raise ParseError(path, f"<{node.tag}>: expected an image size in pixels ({error})", _line_of(text, node.tag)) from error
+        raise ParseError(
+            path, f"<{node.tag}>: expected an image size in pixels ({error})", _line_of(text, node.tag)
+        ) from error
     return None
 
 
@@ -275,12 +303,17 @@ def _parse_opencv_xml(path: Path):
         raise ParseError(path, f"invalid XML ({error})", error.position[0]) from error
     K = _read_node(root, "CameraMatrix", path, text)
     if K.shape != (3, 3):
-        raise ParseError(path, f"<CameraMatrix>: expected a 3x3 matrix, got shape {K.shape}", _line_of(text, "CameraMatrix"))
+        raise ParseError(
+            path, f"<CameraMatrix>: expected a 3x3 matrix, got shape {K.shape}", _line_of(text, "CameraMatrix")
+        )
     dist = _read_node(root, "DistortionCoeffs", path, text, required=False)
     dist = np.zeros(5) if dist is None else dist.ravel()
     if dist.size < 4 or np.any(dist[5:] != 0):
-        raise ParseError(path, f"<DistortionCoeffs>: expected 4 or 5 coefficients (k1, k2, p1, p2[, k3]), got {dist.tolist()}",
-                         _line_of(text, "DistortionCoeffs"))
+        raise ParseError(
+            path,
+            f"<DistortionCoeffs>: expected 4 or 5 coefficients (k1, k2, p1, p2[, k3]), got {dist.tolist()}",
+            _line_of(text, "DistortionCoeffs"),
+        )
     dist = np.concatenate([dist[:5], np.zeros(5 - min(dist.size, 5))])
     rotation = _read_node(root, "Rotation", path, text)
     if rotation.size == 3:
@@ -291,11 +324,16 @@ def _parse_opencv_xml(path: Path):
     elif rotation.shape == (3, 3):
         R = rotation
     else:
-        raise ParseError(path, f"<Rotation>: expected a Rodrigues vector (3 numbers) or a 3x3 matrix, got shape {rotation.shape}",
-                         _line_of(text, "Rotation"))
+        raise ParseError(
+            path,
+            f"<Rotation>: expected a Rodrigues vector (3 numbers) or a 3x3 matrix, got shape {rotation.shape}",
+            _line_of(text, "Rotation"),
+        )
     translation = _read_node(root, "Translation", path, text)
     if translation.size != 3:
-        raise ParseError(path, f"<Translation>: expected 3 numbers (mm), got {translation.size}", _line_of(text, "Translation"))
+        raise ParseError(
+            path, f"<Translation>: expected 3 numbers (mm), got {translation.size}", _line_of(text, "Translation")
+        )
     return K, dist, R, translation.ravel() * OPENCV_LENGTH_UNIT, _image_size_from_xml(root, path, text)
 
 
@@ -303,22 +341,32 @@ def _opencv_camera(path: Path, name: str, image_size, fallback_size=None) -> Cam
     K, dist, R, t, size = _parse_opencv_xml(path)
     if size is not None and image_size is not None and tuple(image_size) != size:
         raise InputError(f"camera '{name}' ({path}): image_size {tuple(image_size)} differs from the file's {size}")
-    size = size or (None if image_size is None else tuple(image_size)) or (None if fallback_size is None else fallback_size())
+    size = (
+        size
+        or (None if image_size is None else tuple(image_size))
+        or (None if fallback_size is None else fallback_size())
+    )
     if size is None:
-        raise ParseError(path, "missing node <image_width>/<image_height> (or <image_size>), and no image size was given")
+        raise ParseError(
+            path, "missing node <image_width>/<image_height> (or <image_size>), and no image size was given"
+        )
     try:
         return Camera(K=K, R=R, t=t, width=size[0], height=size[1], dist=dist, name=name)
     except InputError as error:
         field = re.search(r"'\.(\w+):", str(error))  # Camera's messages read "Camera 'name'.field: ..."
         node = _FIELD_NODES.get(field and field.group(1))
-        raise ParseError(path, str(error), None if node is None else _line_of(path.read_text(errors="replace"), node)) from error
+        raise ParseError(
+            path, str(error), None if node is None else _line_of(path.read_text(errors="replace"), node)
+        ) from error
 
 
 # The calibration node each Camera field comes from, for the line of an error.
 _FIELD_NODES = {"K": "CameraMatrix", "R": "Rotation", "t": "Translation", "dist": "DistortionCoeffs"}
 
 
-def load_opencv_camera(xml_path: str | Path, name: str | None = None, image_size: tuple[int, int] | None = None) -> Camera:
+def load_opencv_camera(
+    xml_path: str | Path, name: str | None = None, image_size: tuple[int, int] | None = None
+) -> Camera:
     """One camera from an OpenCV FileStorage XML calibration, in the file's own world frame.
 
     Reads ``CameraMatrix`` (3x3), ``DistortionCoeffs`` (4 or 5; missing = none), ``Rotation``
@@ -395,13 +443,18 @@ def load_opencv_rig(
     folder = Path(folder)
     if not folder.is_dir():
         raise ParseError(folder, "expected a folder of camera sub-folders, got no such folder")
-    configs = sorted((d / config_name for d in folder.iterdir() if (d / config_name).is_file()), key=lambda p: _natural_key(p.parent.name))
+    configs = sorted(
+        (d / config_name for d in folder.iterdir() if (d / config_name).is_file()),
+        key=lambda p: _natural_key(p.parent.name),
+    )
     if not configs:
         raise ParseError(folder, f"expected camera sub-folders holding {config_name}, found none")
     A = up_axis_rotation(up_axis)
     cameras = []
     for config in configs:
-        camera = _opencv_camera(config, config.parent.name, image_size, lambda: _image_size_from_folder(config.parent))
+        camera = _opencv_camera(
+            config, config.parent.name, image_size, lambda folder=config.parent: _image_size_from_folder(folder)
+        )
         cameras.append(rotate_world(camera, A))
     try:
         check_in_front(cameras, capture_center)

@@ -45,7 +45,9 @@ class Camera:
             try:
                 value = np.asarray(raw, dtype=np.float64)
             except (TypeError, ValueError):
-                raise InputError(f"Camera '{self.name}'.{field}: expected an array of numbers of shape {shape}, got {repr(raw)[:120]}") from None
+                raise InputError(
+                    f"Camera '{self.name}'.{field}: expected an array of numbers of shape {shape}, got {repr(raw)[:120]}"
+                ) from None
             if value.shape != shape:
                 raise InputError(f"Camera '{self.name}'.{field}: expected shape {shape}, got {value.shape}")
             if not np.all(np.isfinite(value)):
@@ -55,12 +57,16 @@ class Camera:
         if abs(np.linalg.det(self.K)) < 1e-12 or self.K[2, 2] == 0:
             raise InputError(f"Camera '{self.name}'.K: expected an invertible camera matrix, got {self.K.tolist()}")
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
-            raise InputError(f"Camera '{self.name}'.R: expected a rotation matrix (orthonormal, det +1), got {self.R.tolist()}")
+            raise InputError(
+                f"Camera '{self.name}'.R: expected a rotation matrix (orthonormal, det +1), got {self.R.tolist()}"
+            )
         for field in ("width", "height"):
             value = getattr(self, field)
             is_number = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
             if not is_number or int(value) != value or value <= 0:
-                raise InputError(f"Camera '{self.name}'.{field}: expected a positive integer number of pixels, got {value!r}")
+                raise InputError(
+                    f"Camera '{self.name}'.{field}: expected a positive integer number of pixels, got {value!r}"
+                )
             object.__setattr__(self, field, int(value))
 
     @property
@@ -68,7 +74,9 @@ class Camera:
         """Camera centre in world coordinates."""
         return -self.R.T @ self.t
 
-    def project(self, points: Float[np.ndarray, "*batch 3"]) -> tuple[Float[np.ndarray, "*batch 2"], Float[np.ndarray, "*batch"]]:
+    def project(
+        self, points: Float[np.ndarray, "*batch 3"]
+    ) -> tuple[Float[np.ndarray, "*batch 2"], Float[np.ndarray, "*batch"]]:
         """World points -> (pixel coordinates (u, v), depth along the optical axis)."""
         return project_points(self.K, self.R, self.t, self.dist, np.asarray(points, dtype=np.float64))
 
@@ -86,7 +94,11 @@ def project_points(K, R, t, dist, points):
 
 
 def project_points_jax(
-    K: Float[Array, "3 3"], R: Float[Array, "3 3"], t: Float[Array, "3"], dist: Float[Array, "5"], points: Float[Array, "*batch 3"]
+    K: Float[Array, "3 3"],
+    R: Float[Array, "3 3"],
+    t: Float[Array, 3],
+    dist: Float[Array, 5],
+    points: Float[Array, "*batch 3"],
 ) -> tuple[Float[Array, "*batch 2"], Float[Array, "*batch"]]:
     """The same projection in jax.numpy, for one camera (vmap over cameras)."""
     cam = points @ R.T + t.reshape((1,) * (points.ndim - 1) + (3,))  # explicit rank: no implicit promotion
@@ -167,7 +179,7 @@ class Rig:
     def centers(self) -> Float[np.ndarray, "C 3"]:
         return np.stack([c.center for c in self.cameras])
 
-    def subset(self, n: int) -> "Rig":
+    def subset(self, n: int) -> Rig:
         """The first ``n`` cameras (rigs from :func:`ring_rig` spread any prefix around the ring)."""
         return Rig(self.cameras[:n])
 
@@ -213,12 +225,16 @@ def look_at_camera(
     """
     for what, value in (("width", width), ("height", height)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
-            raise InputError(f"look_at_camera('{name}').{what}: expected a positive integer number of pixels, got {value!r}")
+            raise InputError(
+                f"look_at_camera('{name}').{what}: expected a positive integer number of pixels, got {value!r}"
+            )
     center = _vector3(center, f"look_at_camera('{name}').center")
     target = _vector3(target, f"look_at_camera('{name}').target")
     up = _vector3(up, f"look_at_camera('{name}').up")
     if focal_px is not None and fov_deg is not None:
-        raise InputError(f"look_at_camera('{name}'): expected focal_px or fov_deg, got both ({focal_px!r}, {fov_deg!r})")
+        raise InputError(
+            f"look_at_camera('{name}'): expected focal_px or fov_deg, got both ({focal_px!r}, {fov_deg!r})"
+        )
     if focal_px is None:
         fov = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
         if not (math.isfinite(fov) and 0 < fov < 180):
@@ -228,11 +244,15 @@ def look_at_camera(
         raise InputError(f"look_at_camera('{name}').focal_px: expected a positive number, got {focal_px!r}")
     forward = target - center
     if np.linalg.norm(forward) < 1e-9:
-        raise InputError(f"look_at_camera('{name}'): expected the target in front of the camera, got target == center {center.tolist()}")
+        raise InputError(
+            f"look_at_camera('{name}'): expected the target in front of the camera, got target == center {center.tolist()}"
+        )
     forward = forward / np.linalg.norm(forward)
     right = np.cross(forward, up)
     if np.linalg.norm(right) < 1e-9 * np.linalg.norm(up) or np.linalg.norm(up) == 0:
-        raise InputError(f"look_at_camera('{name}').up: expected a direction not parallel to the view direction {forward.tolist()}, got {up.tolist()}")
+        raise InputError(
+            f"look_at_camera('{name}').up: expected a direction not parallel to the view direction {forward.tolist()}, got {up.tolist()}"
+        )
     right = right / np.linalg.norm(right)
     down = np.cross(forward, right)
     R = np.stack([right, down, forward])
@@ -240,7 +260,9 @@ def look_at_camera(
     try:
         dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"look_at_camera('{name}').dist: expected five numbers (k1, k2, p1, p2, k3), got {dist!r}") from None
+        raise InputError(
+            f"look_at_camera('{name}').dist: expected five numbers (k1, k2, p1, p2, k3), got {dist!r}"
+        ) from None
     return Camera(K=K, R=R, t=-R @ center, width=width, height=height, dist=dist, name=name)
 
 
@@ -324,7 +346,9 @@ def ring_rig(
     for k, slot in enumerate(ring_order(int(n_cameras))):
         azimuth = math.radians(azimuth_deg) + 2 * math.pi * slot / n_cameras
         center = (cx + radius * math.cos(azimuth), cy + radius * math.sin(azimuth), heights[slot % len(heights)])
-        cameras.append(look_at_camera(center, target, width=width, height=height, fov_deg=fov_deg, name=f"{name_prefix}{k}"))
+        cameras.append(
+            look_at_camera(center, target, width=width, height=height, fov_deg=fov_deg, name=f"{name_prefix}{k}")
+        )
     return Rig(tuple(cameras))
 
 
@@ -349,7 +373,7 @@ UNDISTORT_TOLERANCE = 1e-12
 
 def undistort_points(
     K: Float[np.ndarray, "3 3"],
-    dist: Float[np.ndarray, "5"],
+    dist: Float[np.ndarray, 5],
     uv: Float[np.ndarray, "*batch 2"],
     iterations: int = 20,
 ) -> Float[np.ndarray, "*batch 2"]:
@@ -404,7 +428,9 @@ def _newton_step(x, y, xd, yd, dist):
     return det, (d * ex - b * ey) / det, (a * ey - c * ex) / det
 
 
-def pixel_rays(camera: Camera, uv: Float[np.ndarray, "*batch 2"]) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "*batch 3"]]:
+def pixel_rays(
+    camera: Camera, uv: Float[np.ndarray, "*batch 2"]
+) -> tuple[Float[np.ndarray, 3], Float[np.ndarray, "*batch 3"]]:
     """World rays through pixels ``uv`` of ``camera``: (its centre, unit directions); NaN where undistortion fails."""
     xy = undistort_points(camera.K, camera.dist, uv)
     d_cam = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)

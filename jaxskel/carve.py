@@ -177,7 +177,11 @@ def _project(cams, c, distorted, px, py, pz):
         nu = P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]
         nv = P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]
         depth = P[c, 2, 0] * px + P[c, 2, 1] * py + P[c, 2, 2] * pz + P[c, 2, 3]
-        return nu / jnp.where(jnp.abs(depth) < 1e-12, 1e-12, depth), nv / jnp.where(jnp.abs(depth) < 1e-12, 1e-12, depth), depth
+        return (
+            nu / jnp.where(jnp.abs(depth) < 1e-12, 1e-12, depth),
+            nv / jnp.where(jnp.abs(depth) < 1e-12, 1e-12, depth),
+            depth,
+        )
     x_c = R[c, 0, 0] * px + R[c, 0, 1] * py + R[c, 0, 2] * pz + t[c, 0]
     y_c = R[c, 1, 0] * px + R[c, 1, 1] * py + R[c, 1, 2] * pz + t[c, 1]
     depth = R[c, 2, 0] * px + R[c, 2, 1] * py + R[c, 2, 2] * pz + t[c, 2]
@@ -229,7 +233,14 @@ def _box_bounds(u, v, depth, reduce):
     r0 = jnp.floor(reduce(v, jnp.minimum) + (0.5 - MARGIN_PX))
     r1 = jnp.floor(reduce(v, jnp.maximum) + (0.5 + MARGIN_PX))
     lo, hi = jnp.float32(-_NOT_IN_FRONT), jnp.float32(_NOT_IN_FRONT)
-    return jnp.stack([jnp.where(in_front, c0, lo), jnp.where(in_front, c1, hi), jnp.where(in_front, r0, lo), jnp.where(in_front, r1, hi)])
+    return jnp.stack(
+        [
+            jnp.where(in_front, c0, lo),
+            jnp.where(in_front, c1, hi),
+            jnp.where(in_front, r0, lo),
+            jnp.where(in_front, r1, hi),
+        ]
+    )
 
 
 def _fold_lattice(a, f):
@@ -363,7 +374,9 @@ def _stage_blocks(sat, bounds, cams, origin, voxel_size, min_views, *, distorted
         a = f(a[:, :, 1:], a[:, :, :-1])
         return f(a[:, :, :, 1:], a[:, :, :, :-1]).reshape(kb, 8)
 
-    sub_bounds = jnp.stack([_box_bounds(*_project_corners(cams, c, distorted, points), fold) for c in range(len(distorted))])
+    sub_bounds = jnp.stack(
+        [_box_bounds(*_project_corners(cams, c, distorted, points), fold) for c in range(len(distorted))]
+    )
     sub_corner = (corner[:, None, :] + _offsets(2, SUB)[None]).reshape(-1, 3)
     return sub_bounds, sub_corner, jnp.repeat(valid, 8), count
 
@@ -376,15 +389,30 @@ def _offsets_grid(n):
     return np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
 
 
-def _stage_voxels(silhouettes, sat, sub_bounds, sub_corner, sub_valid, cams, origin, voxel_size, min_views, *,
-                  distorted, grid_shape, capacity):
+def _stage_voxels(
+    silhouettes,
+    sat,
+    sub_bounds,
+    sub_corner,
+    sub_valid,
+    cams,
+    origin,
+    voxel_size,
+    min_views,
+    *,
+    distorted,
+    grid_shape,
+    capacity,
+):
     """Stage 3: candidate 4^3 sub-blocks -> the rule on their voxels; (occupied, flat index) per voxel."""
     C, H, W = silhouettes.shape
     mask = _block_candidates(sat, sub_bounds.reshape(C, 4, -1), min_views, (H, W)) & sub_valid
     ids, count = _compact(mask, capacity)
     corner = jnp.concatenate([sub_corner, jnp.zeros((1, 3), jnp.int32)])[ids]
     valid = ids < mask.shape[0]
-    occupied, flat, summary = _carve_blocks(silhouettes, cams, origin, voxel_size, min_views, corner, valid, distorted, grid_shape)
+    occupied, flat, summary = _carve_blocks(
+        silhouettes, cams, origin, voxel_size, min_views, corner, valid, distorted, grid_shape
+    )
     return occupied, flat, summary, count
 
 
@@ -403,8 +431,13 @@ def _carve_blocks(silhouettes, cams, origin, voxel_size, min_views, corner, vali
     occupied = _test_voxels(silhouettes, cams, distorted, px, py, pz, min_views) & inside
     flat = jnp.where(inside, (vi * Y + vj) * Z + vk, X * Y * Z)
     side = (vi == 0) | (vi == X - 1) | (vj == 0) | (vj == Y - 1) | (vk == Z - 1)
-    summary = jnp.stack([jnp.sum(occupied.astype(jnp.int32)), jnp.any(occupied & side).astype(jnp.int32),
-                         jnp.any(occupied & (vk == 0)).astype(jnp.int32)])
+    summary = jnp.stack(
+        [
+            jnp.sum(occupied.astype(jnp.int32)),
+            jnp.any(occupied & side).astype(jnp.int32),
+            jnp.any(occupied & (vk == 0)).astype(jnp.int32),
+        ]
+    )
     return occupied, flat, summary
 
 
@@ -448,8 +481,9 @@ def _main_component(coarse):
     return coarse & (labels == jnp.argmin(jnp.where(largest, mean_distance, jnp.inf)))
 
 
-def _stage_place(silhouettes, cams, capture_queries, capture_origin, voxel_size, min_views, *,
-                 distorted, grid_shape, n_blocks):
+def _stage_place(
+    silhouettes, cams, capture_queries, capture_origin, voxel_size, min_views, *, distorted, grid_shape, n_blocks
+):
     """Placement: coarse carve of the capture area -> the fine grid's origin (in capture voxels)
     and the pixel bounds of its 8^3 blocks; also the silhouettes' tables."""
     sat = _pooled_sat(silhouettes)
@@ -553,7 +587,9 @@ class Carver:
 
     @property
     def _kernels(self) -> dict:
-        return _compiled_stages(self.distorted, self.rig.image_shape, self.grid_shape, self.block_capacity, self.sub_capacity)
+        return _compiled_stages(
+            self.distorted, self.rig.image_shape, self.grid_shape, self.block_capacity, self.sub_capacity
+        )
 
     @functools.cached_property
     def _scalars(self):
@@ -583,7 +619,9 @@ class Carver:
         k = self._kernels[mode]
         vs, mv = self._scalars
         sub_bounds, sub_corner, sub_valid, n8 = k["blocks"](sat, bounds, self.cams, origin, vs, mv)
-        occupied, flat, summary, n4 = k["voxels"](sil, sat, sub_bounds, sub_corner, sub_valid, self.cams, origin, vs, mv)
+        occupied, flat, summary, n4 = k["voxels"](
+            sil, sat, sub_bounds, sub_corner, sub_valid, self.cams, origin, vs, mv
+        )
         return k["write"](occupied, flat), summary, n8, n4
 
     def _finish(self, mode, sil, origin, grid, summary, n8, n4):
@@ -604,8 +642,14 @@ class Carver:
         return grid, np.asarray(summary), overflow
 
 
-def capture_grid(rig: Rig, grid_shape=PAPER_SHAPE, voxel_size: float = PAPER_VOXEL_SIZE, views: int | None = None,
-                 headroom: float = CAPTURE_HEADROOM, sample_step: float = 0.05) -> GridSpec:
+def capture_grid(
+    rig: Rig,
+    grid_shape=PAPER_SHAPE,
+    voxel_size: float = PAPER_VOXEL_SIZE,
+    views: int | None = None,
+    headroom: float = CAPTURE_HEADROOM,
+    sample_step: float = 0.05,
+) -> GridSpec:
     """The default capture area of a rig: a coarse grid (blocks of :data:`COARSE_BLOCK` fine voxels).
 
     The floor-to-top box around the floor points that at least ``views`` cameras (default: all of
@@ -644,7 +688,9 @@ def capture_grid(rig: Rig, grid_shape=PAPER_SHAPE, voxel_size: float = PAPER_VOX
     n_xy = np.ceil(size / edge).astype(int) + 1
     origin_xy = np.round((mid - n_xy * edge / 2) / voxel_size) * voxel_size
     nz = int(math.ceil(top / edge))
-    return GridSpec(shape=(int(n_xy[0]), int(n_xy[1]), nz), voxel_size=edge, origin=(float(origin_xy[0]), float(origin_xy[1]), 0.0))
+    return GridSpec(
+        shape=(int(n_xy[0]), int(n_xy[1]), nz), voxel_size=edge, origin=(float(origin_xy[0]), float(origin_xy[1]), 0.0)
+    )
 
 
 def make_carver(
@@ -669,10 +715,14 @@ def make_carver(
         raise InputError(f"make_carver.rig: expected a jaxskel.camera.Rig, got {type(rig).__name__}")
     grid = GridSpec(shape=tuple(grid_shape), voxel_size=voxel_size)  # validates shape and voxel size
     if isinstance(min_views, bool) or int(min_views) != min_views or not 1 <= min_views <= len(rig):
-        raise InputError(f"make_carver.min_views: expected an integer in [1, {len(rig)}] (the rig's cameras), got {min_views!r}")
+        raise InputError(
+            f"make_carver.min_views: expected an integer in [1, {len(rig)}] (the rig's cameras), got {min_views!r}"
+        )
     if capture is None:
         capture = capture_grid(rig, grid.shape, grid.voxel_size)
-    elif not isinstance(capture, GridSpec) or not math.isclose(capture.voxel_size, COARSE_BLOCK * grid.voxel_size, rel_tol=1e-9):
+    elif not isinstance(capture, GridSpec) or not math.isclose(
+        capture.voxel_size, COARSE_BLOCK * grid.voxel_size, rel_tol=1e-9
+    ):
         raise InputError(
             f"make_carver.capture: expected a GridSpec with voxel_size {COARSE_BLOCK} x {grid.voxel_size} m, got {capture!r}"
         )
@@ -694,9 +744,18 @@ def make_carver(
         cams, distorted, jnp.asarray(capture.origin, _F32), jnp.asarray(capture.voxel_size, _F32), capture.shape
     )
     capture_queries = jax.jit(_box_queries, static_argnums=1)(capture_bounds, rig.image_shape)
-    return Carver(rig=rig, grid_shape=grid.shape, voxel_size=grid.voxel_size, min_views=int(min_views), capture=capture,
-                  block_capacity=block_capacity, sub_capacity=sub_capacity, cams=cams, distorted=distorted,
-                  capture_queries=capture_queries)
+    return Carver(
+        rig=rig,
+        grid_shape=grid.shape,
+        voxel_size=grid.voxel_size,
+        min_views=int(min_views),
+        capture=capture,
+        block_capacity=block_capacity,
+        sub_capacity=sub_capacity,
+        cams=cams,
+        distorted=distorted,
+        capture_queries=capture_queries,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -723,7 +782,9 @@ def _check_silhouettes(silhouettes, rig: Rig, name: str, batched: bool, to_devic
     dtype = np.dtype(silhouettes.dtype)
     if dtype == np.uint8:
         if bool((silhouettes > 1).any()):
-            raise InputError(f"{name}: expected values 0 or 1 in a uint8 array, got a maximum of {int(silhouettes.max())}")
+            raise InputError(
+                f"{name}: expected values 0 or 1 in a uint8 array, got a maximum of {int(silhouettes.max())}"
+            )
         silhouettes = silhouettes != 0
     elif dtype != np.bool_:
         raise InputError(f"{name}: expected dtype bool (or uint8 of 0/1), got {describe_array(silhouettes)}")
@@ -759,7 +820,9 @@ def _cached_carver(rig: Rig, shape: tuple[int, int, int], voxel_size: float, min
     return _CARVERS[key]
 
 
-def carve_hull(silhouettes: ArrayLike, rig: Rig, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS) -> Bool[Array, "X Y Z"]:
+def carve_hull(
+    silhouettes: ArrayLike, rig: Rig, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS
+) -> Bool[Array, "X Y Z"]:
     """Visual hull of ``silhouettes`` (C, H, W) bool (or uint8 0/1), in ``rig``'s camera order, on ``grid``.
 
     Returns the occupancy (X, Y, Z) as a JAX device array (the rule: module docstring). The kernels
@@ -792,8 +855,16 @@ def _result(carver: Carver, occupancy, start, outside, any_set, summary, overflo
         status = "extra"
     else:
         status = "ok"
-    return CarveResult(occupancy=np.asarray(occupancy), grid=grid, fits=outside == 0, touches_border=touches, status=status,
-                       coarse_outside=outside, n_occupied=n_occupied, overflow=bool(overflow))
+    return CarveResult(
+        occupancy=np.asarray(occupancy),
+        grid=grid,
+        fits=outside == 0,
+        touches_border=touches,
+        status=status,
+        coarse_outside=outside,
+        n_occupied=n_occupied,
+        overflow=bool(overflow),
+    )
 
 
 def _place(carver: Carver, mode: str, sil):
@@ -842,7 +913,9 @@ def carve_batch(silhouettes: ArrayLike, carver: Carver, *, chunk: int = BATCH_CH
     for n, sil, origin, start, outside, any_set, dispatched in queued:
         grids, summary, overflow = carver._finish("batched", sil, origin, *dispatched)
         grids, start, outside, any_set = np.asarray(grids), np.asarray(start), np.asarray(outside), np.asarray(any_set)
-        results += [_result(carver, grids[f], start[f], outside[f], any_set[f], summary[f], overflow[f]) for f in range(n)]
+        results += [
+            _result(carver, grids[f], start[f], outside[f], any_set[f], summary[f], overflow[f]) for f in range(n)
+        ]
     return tuple(results)
 
 
@@ -929,7 +1002,9 @@ def placement_lattice(carver: Carver) -> GridSpec:
     return GridSpec(shape=tuple(int(n) for n in shape), voxel_size=carver.voxel_size, origin=tuple(origin.tolist()))
 
 
-def carve_hull_tables(silhouettes, tables: PixelTables, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS) -> np.ndarray:
+def carve_hull_tables(
+    silhouettes, tables: PixelTables, grid: GridSpec, *, min_views: int = DEFAULT_MIN_VIEWS
+) -> np.ndarray:
     """:func:`carve_hull_numpy` from precomputed projections: per camera one gather of the grid's
     voxels' pixels and an AND, then the view count. ``grid`` must lie on ``tables.lattice``; a grid
     that reaches outside it is carved by :func:`carve_hull_numpy`."""

@@ -25,8 +25,14 @@ def _cmd_run(args) -> int:
     from jaxskel import experiment as runner
 
     try:
-        runner.run_config(Path(args.config), overrides=args.set or [], out_dir=None if args.out is None else Path(args.out),
-                          scheduler=args.scheduler, workers=args.workers, progress=not args.quiet)
+        runner.run_config(
+            Path(args.config),
+            overrides=args.set or [],
+            out_dir=None if args.out is None else Path(args.out),
+            scheduler=args.scheduler,
+            workers=args.workers,
+            progress=not args.quiet,
+        )
     except ConfigError as err:
         if err.path is not None:
             raise
@@ -41,9 +47,17 @@ def _cmd_run(args) -> int:
 def _cmd_estimate(args) -> int:
     from jaxskel import estimate_cli
 
-    estimate_cli.estimate_folder(rig=Path(args.rig), silhouettes=Path(args.silhouettes), out_dir=Path(args.out),
-                                 up_axis=args.up_axis, subject_height=args.height, figures=not args.no_figures,
-                                 threshold=args.threshold, pattern=args.mask_glob, head_at_top=args.head_at_top)
+    estimate_cli.estimate_folder(
+        rig=Path(args.rig),
+        silhouettes=Path(args.silhouettes),
+        out_dir=Path(args.out),
+        up_axis=args.up_axis,
+        subject_height=args.height,
+        figures=not args.no_figures,
+        threshold=args.threshold,
+        pattern=args.mask_glob,
+        head_at_top=args.head_at_top,
+    )
     return 0
 
 
@@ -64,9 +78,13 @@ def _cmd_data(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxskel", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
-    parser.add_argument("--cpus", type=int, metavar="N",
-                        help="run on N of this machine's CPUs, so that JAX computes with N threads (Linux; default: "
-                             "all). One thread labels and fits a frame faster, carving is slower: see the README")
+    parser.add_argument(
+        "--cpus",
+        type=int,
+        metavar="N",
+        help="run on N of this machine's CPUs, so that JAX computes with N threads (Linux; default: "
+        "all). One thread labels and fits a frame faster, carving is slower: see the README",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="run the pipeline on the built-in motion and write figures + metrics.json")
@@ -88,12 +106,23 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--silhouettes", required=True, help="folder of <camera>/<frame>.png masks")
     est.add_argument("--out", required=True, help="output folder")
     est.add_argument("--up-axis", default="z", help="world axis that points up in the calibration: x, y, z, -x, -y, -z")
-    est.add_argument("--height", type=float, default=1.75, help="subject stature in metres for the template (default 1.75)")
-    est.add_argument("--threshold", type=int, default=0,
-                     help="foreground when the mask value exceeds this (default 0: any non-zero; ~127 for JPEG masks)")
-    est.add_argument("--mask-glob", default="*", help="glob selecting the mask files in each camera folder (default: all images)")
-    est.add_argument("--head-at-top", action="store_true",
-                     help="the highest voxel is the head (the paper's assumption; no hands above the head)")
+    est.add_argument(
+        "--height", type=float, default=1.75, help="subject stature in metres for the template (default 1.75)"
+    )
+    est.add_argument(
+        "--threshold",
+        type=int,
+        default=0,
+        help="foreground when the mask value exceeds this (default 0: any non-zero; ~127 for JPEG masks)",
+    )
+    est.add_argument(
+        "--mask-glob", default="*", help="glob selecting the mask files in each camera folder (default: all images)"
+    )
+    est.add_argument(
+        "--head-at-top",
+        action="store_true",
+        help="the highest voxel is the head (the paper's assumption; no hands above the head)",
+    )
     est.add_argument("--no-figures", action="store_true", help="skip the per-frame figures")
     est.set_defaults(func=_cmd_estimate)
 

@@ -70,7 +70,7 @@ def _in_data_root(path: str | None) -> str | None:
                 root = datasets.data_root()
             except InputError as err:
                 raise _FieldError("cmu_dir", str(err)) from None
-            return str(root) + path[len(variable):]
+            return str(root) + path[len(variable) :]
     return path
 
 
@@ -95,11 +95,14 @@ class DataConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "cmu_dir", _in_data_root(self.cmu_dir))
-        _check(self, {
-            "frame_step": (lambda v: v >= 1, "an integer >= 1"),
-            "max_frames": (_optional(lambda v: v >= 1), "an integer >= 1 or null"),
-            "builtin_seconds": (_positive, "a positive number of seconds"),
-        })
+        _check(
+            self,
+            {
+                "frame_step": (lambda v: v >= 1, "an integer >= 1"),
+                "max_frames": (_optional(lambda v: v >= 1), "an integer >= 1 or null"),
+                "builtin_seconds": (_positive, "a positive number of seconds"),
+            },
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,14 +121,20 @@ class RigConfig:
     fov_deg: float | None = None
 
     def __post_init__(self):
-        _check(self, {
-            "n_cameras": (lambda v: v >= 1, "an integer >= 1"),
-            "radius": (_optional(_positive), "a positive number of metres or null"),
-            "heights": (_optional(lambda v: len(v) > 0 and all(math.isfinite(h) for h in v)), "a non-empty list of heights in metres or null"),
-            "width": (lambda v: v >= 1, "a positive number of pixels"),
-            "height": (lambda v: v >= 1, "a positive number of pixels"),
-            "fov_deg": (_optional(lambda v: 0 < v < 180), "a field of view in (0, 180) degrees or null"),
-        })
+        _check(
+            self,
+            {
+                "n_cameras": (lambda v: v >= 1, "an integer >= 1"),
+                "radius": (_optional(_positive), "a positive number of metres or null"),
+                "heights": (
+                    _optional(lambda v: len(v) > 0 and all(math.isfinite(h) for h in v)),
+                    "a non-empty list of heights in metres or null",
+                ),
+                "width": (lambda v: v >= 1, "a positive number of pixels"),
+                "height": (lambda v: v >= 1, "a positive number of pixels"),
+                "fov_deg": (_optional(lambda v: 0 < v < 180), "a field of view in (0, 180) degrees or null"),
+            },
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,12 +151,17 @@ class GridConfig:
     fallback_shape: tuple[int, int, int] | None = rules.FALLBACK_GRID_SHAPE
 
     def __post_init__(self):
-        _check(self, {
-            "shape": (lambda v: all(n >= 1 for n in v), "three positive voxel counts"),
-            "voxel_size": (_positive, "a positive number of metres"),
-            "fallback_shape": (_optional(lambda v: all(n >= s for n, s in zip(v, self.shape)) and tuple(v) != tuple(self.shape)),
-                               "three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape alone"),
-        })
+        _check(
+            self,
+            {
+                "shape": (lambda v: all(n >= 1 for n in v), "three positive voxel counts"),
+                "voxel_size": (_positive, "a positive number of metres"),
+                "fallback_shape": (
+                    _optional(lambda v: all(n >= s for n, s in zip(v, self.shape)) and tuple(v) != tuple(self.shape)),
+                    "three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape alone",
+                ),
+            },
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,12 +182,15 @@ class NoiseConfig:
     seed: int = 0
 
     def __post_init__(self):
-        _check(self, {
-            "boundary_jitter_px": (lambda v: v >= 0, "a number of pixels >= 0"),
-            "hole_rate": (lambda v: math.isfinite(v) and v >= 0, "a rate >= 0"),
-            "hole_radius_px": (lambda v: v >= 0, "a number of pixels >= 0"),
-            "missing_limb_camera": (lambda v: v >= 0, "a camera index >= 0"),
-        })
+        _check(
+            self,
+            {
+                "boundary_jitter_px": (lambda v: v >= 0, "a number of pixels >= 0"),
+                "hole_rate": (lambda v: math.isfinite(v) and v >= 0, "a rate >= 0"),
+                "hole_radius_px": (lambda v: v >= 0, "a number of pixels >= 0"),
+                "missing_limb_camera": (lambda v: v >= 0, "a camera index >= 0"),
+            },
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,8 +238,11 @@ class ExperimentConfig:
     def __post_init__(self):
         _check(self, {"workers": (_optional(lambda v: v >= 1), "a number of worker processes >= 1 or null")})
         if self.rig.file is None and self.carve.min_views > self.rig.n_cameras:
-            raise _FieldError("carve.min_views", f"expected at most rig.n_cameras = {self.rig.n_cameras} "
-                                                 f"(the cameras that can see a voxel), got {self.carve.min_views}")
+            raise _FieldError(
+                "carve.min_views",
+                f"expected at most rig.n_cameras = {self.rig.n_cameras} "
+                f"(the cameras that can see a voxel), got {self.carve.min_views}",
+            )
         if self.data.source == "cmu" and not self.data.sequences:
             raise _FieldError("data.sequences", "expected at least one sequence for source 'cmu'")
 
@@ -245,13 +265,17 @@ class _Loader(yaml.SafeLoader):
 
 
 _Loader.yaml_implicit_resolvers = {
-    first: [(tag, regexp) for tag, regexp in resolvers if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")]
+    first: [
+        (tag, regexp) for tag, regexp in resolvers if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+    ]
     for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
 }
 _Loader.add_implicit_resolver("tag:yaml.org,2002:int", re.compile(r"^[-+]?(0|[1-9][0-9]*)$"), list("-+0123456789"))
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    re.compile(r"^(?:[-+]?(?:[0-9][0-9]*)?\.[0-9]*(?:[eE][-+]?[0-9]+)?|[-+]?[0-9]+[eE][-+]?[0-9]+|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"),
+    re.compile(
+        r"^(?:[-+]?(?:[0-9][0-9]*)?\.[0-9]*(?:[eE][-+]?[0-9]+)?|[-+]?[0-9]+[eE][-+]?[0-9]+|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+    ),
     list("-+0123456789."),
 )
 
@@ -269,7 +293,9 @@ def _read_text(path: Path) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as err:
         line = data.count(b"\n", 0, err.start) + 1
-        raise ConfigError(f"expected UTF-8 text, got the byte 0x{data[err.start]:02x} ({err.reason})", path=path, line=line) from None
+        raise ConfigError(
+            f"expected UTF-8 text, got the byte 0x{data[err.start]:02x} ({err.reason})", path=path, line=line
+        ) from None
 
 
 def _yaml_load_file(path: Path):
@@ -346,8 +372,11 @@ def _check_sweep(config: ExperimentConfig) -> None:
     if not key:
         return
     if key == "method":  # a sweep's runs hold every section explicitly: the method would change no value
-        raise ConfigError("expected a key other than method (its presets apply as a config loads): run a config "
-                          "with method: paper beside one with method: default", key="sweep.key")
+        raise ConfigError(
+            "expected a key other than method (its presets apply as a config loads): run a config "
+            "with method: paper beside one with method: default",
+            key="sweep.key",
+        )
     for i, value in enumerate(values):
         raw = to_dict(config)
         raw.pop("sweep")
@@ -357,7 +386,9 @@ def _check_sweep(config: ExperimentConfig) -> None:
             node = node.setdefault(part, {}) if isinstance(node, dict) else None
         if not isinstance(node, dict):
             raise ConfigError("cannot set a sub-key of a non-mapping value", key="sweep.key")
-        node[last] = {**node.get(last, {}), **value} if isinstance(value, dict) and isinstance(node.get(last), dict) else value
+        node[last] = (
+            {**node.get(last, {}), **value} if isinstance(value, dict) and isinstance(node.get(last), dict) else value
+        )
         try:
             build(ExperimentConfig, raw, None)
         except ConfigError as err:
@@ -402,16 +433,20 @@ def _load_raw(path: Path, seen: tuple[Path, ...], files: list[Path]) -> dict:
     if not isinstance(raw, dict):
         raise ConfigError(f"expected a mapping at the top level, got {type(raw).__name__}", path=path)
     if not raw:
-        raise ConfigError("the config is empty: expected at least a name (and extends: another config, or sections)",
-                          path=path)
+        raise ConfigError(
+            "the config is empty: expected at least a name (and extends: another config, or sections)", path=path
+        )
     parent = raw.pop("extends", None)
     if parent is None:
         return raw
     if not isinstance(parent, str):
-        raise ConfigError(f"expected a file name, got {parent!r}", key="extends", path=path, line=key_line(path, "extends"))
+        raise ConfigError(
+            f"expected a file name, got {parent!r}", key="extends", path=path, line=key_line(path, "extends")
+        )
     if not (path.parent / parent).is_file():
-        raise ConfigError(f"{path.parent / parent}: file not found", key="extends",
-                          path=path, line=key_line(path, "extends"))
+        raise ConfigError(
+            f"{path.parent / parent}: file not found", key="extends", path=path, line=key_line(path, "extends")
+        )
     base = _load_raw(path.parent / parent, seen + (path.resolve(),), files)
     return _merge(base, raw)
 
@@ -451,7 +486,11 @@ def _set_dotted(raw: dict, key: str, value: Any, item: str) -> None:
 def build(cls, raw: Any, path: Path | None, prefix: str = ""):
     """Instantiate dataclass ``cls`` from a mapping, checking keys and types recursively."""
     if not isinstance(raw, dict):
-        raise ConfigError(f"expected a mapping for {cls.__name__}, got {type(raw).__name__}", key=prefix.rstrip(".") or None, path=path)
+        raise ConfigError(
+            f"expected a mapping for {cls.__name__}, got {type(raw).__name__}",
+            key=prefix.rstrip(".") or None,
+            path=path,
+        )
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))
@@ -550,11 +589,14 @@ def _coerce(hint, value, path, key):
 
 def _describe(hint) -> str:
     args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return " or ".join(getattr(a, "__name__", str(a)) for a in args) + (" or null" if type(None) in typing.get_args(hint) else "")
+    return " or ".join(getattr(a, "__name__", str(a)) for a in args) + (
+        " or null" if type(None) in typing.get_args(hint) else ""
+    )
 
 
 def to_dict(config) -> dict:
     """Plain data (lists, dicts, scalars) of a config, for the resolved-config YAML."""
+
     def plain(value):
         if dataclasses.is_dataclass(value):
             return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
@@ -563,6 +605,7 @@ def to_dict(config) -> dict:
         if isinstance(value, dict):
             return {k: plain(v) for k, v in value.items()}
         return value
+
     return plain(config)
 
 

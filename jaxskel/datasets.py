@@ -17,10 +17,14 @@ ENV_VAR = "JAXSKEL_DATA"
 def data_root(required: bool = True) -> Path | None:
     """The data folder: ``$JAXSKEL_DATA``, else ``../shared/data`` from the working directory or the checkout."""
     env = os.environ.get(ENV_VAR)
-    candidates = [Path(env)] if env else [
-        Path.cwd().parent / "shared" / "data",
-        Path(__file__).resolve().parents[2] / "shared" / "data",
-    ]
+    candidates = (
+        [Path(env)]
+        if env
+        else [
+            Path.cwd().parent / "shared" / "data",
+            Path(__file__).resolve().parents[2] / "shared" / "data",
+        ]
+    )
     for candidate in candidates:
         if candidate.is_dir():
             return candidate

@@ -59,8 +59,10 @@ def run_demo(out_dir: Path = Path("out/demo"), n_cameras: int = 10, progress: bo
     metrics = experiment.run_evaluation(config, out_dir, workers=1, progress=progress)
     frame_path = _frame_figure(config, out_dir / "figures" / "frame.png")
     if progress:
-        print(f"jaxskel demo: built-in walk, {n_cameras} cameras; wrote {out_dir / 'metrics.json'}, {frame_path} "
-              f"and the figures in {out_dir / 'figures'}")
+        print(
+            f"jaxskel demo: built-in walk, {n_cameras} cameras; wrote {out_dir / 'metrics.json'}, {frame_path} "
+            f"and the figures in {out_dir / 'figures'}"
+        )
     return metrics
 
 
@@ -77,5 +79,13 @@ def _frame_figure(config: ExperimentConfig, path: Path) -> Path:
         occupied = result.grid.index_to_world(np.argwhere(result.occupancy))
     labels = None if result.labels is None else {j: result.labels.node(j) for j in LABELLED_JOINTS}
     truth = skeleton.cmu_joints(positions[frame], names)
-    return viz.frame_figure(path, silhouettes=silhouettes, occupied_points=occupied, graph=result.graph, labels=labels,
-                            joints=result.joints, truth=truth, title=f"built-in walk, frame {frame + 1}: {result.status}")
+    return viz.frame_figure(
+        path,
+        silhouettes=silhouettes,
+        occupied_points=occupied,
+        graph=result.graph,
+        labels=labels,
+        joints=result.joints,
+        truth=truth,
+        title=f"built-in walk, frame {frame + 1}: {result.status}",
+    )

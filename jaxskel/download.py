@@ -34,7 +34,9 @@ def trial_files(trial: str) -> tuple[str, str, str]:
     return subject, f"{subject}.asf", f"{trial}.amc"
 
 
-def download_cmu(trials, target: str | Path, base_url: str | None = None, progress: bool = True, timeout: float | int = 60.0) -> list[Path]:
+def download_cmu(
+    trials, target: str | Path, base_url: str | None = None, progress: bool = True, timeout: float | int = 60.0
+) -> list[Path]:
     """Download ``trials`` into ``target``; files already present and valid are kept. Returns their paths."""
     base_url = (base_url or CMU_BASE_URL).rstrip("/")
     target = Path(target)
@@ -93,7 +95,9 @@ def _fetch(url: str, path: Path, timeout: float | int, progress: bool) -> Path:
             raise DownloadError(f"{url}: {err} (partial file kept as {part.name}; run again to resume)") from None
     got = part.stat().st_size
     if size is not None and got != size:
-        raise DownloadError(f"{url}: expected {size} bytes, got {got} (partial file kept as {part.name}; run again to resume)")
+        raise DownloadError(
+            f"{url}: expected {size} bytes, got {got} (partial file kept as {part.name}; run again to resume)"
+        )
     part.replace(path)
     if progress:
         print(f"downloaded {path}")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import inspect
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -104,7 +104,7 @@ _TRIANGLE_MAX = 64
 _UNROLL_COLUMNS = 16
 
 
-def _prefix_min(v: Float[Array, "A *batch"], gamma) -> Float[Array, "A *batch"]:
+def _prefix_min(v: Float[Array, A * batch], gamma) -> Float[Array, A * batch]:
     """out[i] = (soft) min of v[0..i], along the first axis (the trailing axes are a batch)."""
     n = v.shape[0]
     if gamma is None:
@@ -169,13 +169,14 @@ def _dtw_jit(a, b, a_len, b_len, cost, cost_param, gamma):
     a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
     cost_param = jnp.asarray(cost_param, jnp.float32)
     gamma = None if gamma is None else jnp.asarray(gamma, jnp.float32)
-    return _dtw_value(a, b, jnp.asarray(a_len, jnp.int32), jnp.asarray(b_len, jnp.int32), resolve_cost(cost),
-                      cost_param, gamma)
+    return _dtw_value(
+        a, b, jnp.asarray(a_len, jnp.int32), jnp.asarray(b_len, jnp.int32), resolve_cost(cost), cost_param, gamma
+    )
 
 
 def dtw_cost(
-    a: Float[ArrayLike, "A"],
-    b: Float[ArrayLike, "B"],
+    a: Float[ArrayLike, A],
+    b: Float[ArrayLike, B],
     a_len: int | Int[ArrayLike, ""] | None = None,
     b_len: int | Int[ArrayLike, ""] | None = None,
     cost: str | Callable = "abs",
@@ -203,8 +204,8 @@ def dtw_cost(
 
 
 def soft_dtw_cost(
-    a: Float[ArrayLike, "A"],
-    b: Float[ArrayLike, "B"],
+    a: Float[ArrayLike, A],
+    b: Float[ArrayLike, B],
     gamma: float | Float[ArrayLike, ""],
     a_len: int | Int[ArrayLike, ""] | None = None,
     b_len: int | Int[ArrayLike, ""] | None = None,
@@ -269,11 +270,10 @@ def cost_matrix(
     return _cost_matrix_jit(end_matrix, count, template.rows, cost, cost_param, gamma)
 
 
-def null_costs(rows: Float[ArrayLike, "5 5"], cost: str | Callable, cost_param: ArrayLike) -> Float[Array, "5"]:
+def null_costs(rows: Float[ArrayLike, "5 5"], cost: str | Callable, cost_param: ArrayLike) -> Float[Array, 5]:
     """Per template joint: the summed local cost of its row of ``rows`` against zeros (traceable).
 
     It is the cost of matching the row to a graph collapsed to a point: the scale of the rejection
     rule (:func:`jaxskel.assign.reject`), in the units of the local cost."""
     cost_fn = resolve_cost(cost)
     return jnp.sum(cost_fn(rows, jnp.zeros_like(rows), cost_param), axis=1)
-

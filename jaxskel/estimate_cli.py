@@ -51,7 +51,9 @@ def read_mask(path: Path, threshold: int = 0) -> np.ndarray:
     return values > threshold
 
 
-def load_silhouette_folder(folder: Path, rig: camera.Rig, threshold: int = 0, pattern: str = "*") -> tuple[list[str], np.ndarray]:
+def load_silhouette_folder(
+    folder: Path, rig: camera.Rig, threshold: int = 0, pattern: str = "*"
+) -> tuple[list[str], np.ndarray]:
     """(frame names, silhouettes (F, C, H, W) bool) from ``<folder>/<camera>/<frame>.<ext>``.
 
     ``pattern`` (a glob) selects the mask files in each camera folder."""
@@ -81,7 +83,9 @@ def load_silhouette_folder(folder: Path, rig: camera.Rig, threshold: int = 0, pa
         for f, path in enumerate(camera_paths):
             mask = read_mask(path, threshold)
             if mask.shape != (H, W):
-                raise InputError(f"{path}: expected a {W}x{H} mask (the rig's image size), got {mask.shape[1]}x{mask.shape[0]}")
+                raise InputError(
+                    f"{path}: expected a {W}x{H} mask (the rig's image size), got {mask.shape[1]}x{mask.shape[0]}"
+                )
             out[f, c] = mask
     return frames, out
 
@@ -103,8 +107,17 @@ def stature_template(height: float) -> Template:
     return Template(rest * (height / stature), name=f"builtin scaled to {height:.2f} m")
 
 
-def estimate_folder(rig: Path, silhouettes: Path, out_dir: Path, up_axis: str = "z", subject_height: float = 1.75,
-                    figures: bool = True, threshold: int = 0, pattern: str = "*", head_at_top: bool = False) -> list[dict]:
+def estimate_folder(
+    rig: Path,
+    silhouettes: Path,
+    out_dir: Path,
+    up_axis: str = "z",
+    subject_height: float = 1.75,
+    figures: bool = True,
+    threshold: int = 0,
+    pattern: str = "*",
+    head_at_top: bool = False,
+) -> list[dict]:
     # Inputs are checked before the pipeline (and JAX) is imported, so a typo fails at once.
     rig_obj = load_rig_any(rig, up_axis)
     frames, masks = load_silhouette_folder(silhouettes, rig_obj, threshold, pattern)
@@ -122,24 +135,50 @@ def estimate_folder(rig: Path, silhouettes: Path, out_dir: Path, up_axis: str = 
     for name, frame in zip(frames, masks):
         result = estimator(frame)
         joints = None if result.joints is None else result.joints
-        records.append({"frame": name, "status": result.status,
-                        "joints": None if joints is None else {j: [float(v) for v in joints[k]] for k, j in enumerate(JOINTS)},
-                        "times_ms": result.times_ms})
-        print(f"{name}: {result.status}" + ("" if joints is None else
-              f", head at {joints[0, 2]:.2f} m, feet at {joints[JOINT_INDEX['FootL'], 2]:.2f} / {joints[JOINT_INDEX['FootR'], 2]:.2f} m"))
+        records.append(
+            {
+                "frame": name,
+                "status": result.status,
+                "joints": None if joints is None else {j: [float(v) for v in joints[k]] for k, j in enumerate(JOINTS)},
+                "times_ms": result.times_ms,
+            }
+        )
+        print(
+            f"{name}: {result.status}"
+            + (
+                ""
+                if joints is None
+                else f", head at {joints[0, 2]:.2f} m, feet at {joints[JOINT_INDEX['FootL'], 2]:.2f} / {joints[JOINT_INDEX['FootR'], 2]:.2f} m"
+            )
+        )
         if figures:
             occupied = None
             if result.occupancy is not None and result.grid is not None:
                 occupied = result.grid.index_to_world(np.argwhere(result.occupancy))
-            labels = None if result.labels is None else {j: result.labels.node(j) for j in ("Head", "HandL", "HandR", "FootL", "FootR", "Neck", "Pelvis")}
-            viz.frame_figure(out_dir / "figures" / f"{name}.png", silhouettes=frame, occupied_points=occupied,
-                             graph=result.graph, labels=labels, joints=joints, title=f"{name}: {result.status}",
-                             n_views=min(4, len(rig_obj)))
+            labels = (
+                None
+                if result.labels is None
+                else {j: result.labels.node(j) for j in ("Head", "HandL", "HandR", "FootL", "FootR", "Neck", "Pelvis")}
+            )
+            viz.frame_figure(
+                out_dir / "figures" / f"{name}.png",
+                silhouettes=frame,
+                occupied_points=occupied,
+                graph=result.graph,
+                labels=labels,
+                joints=joints,
+                title=f"{name}: {result.status}",
+                n_views=min(4, len(rig_obj)),
+            )
     (out_dir / "joints.json").write_text(json.dumps(records, indent=2) + "\n")
     with open(out_dir / "joints.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["frame", "status"] + [f"{j}_{a}" for j in JOINTS for a in "xyz"])
         for r in records:
-            values = [""] * (3 * len(JOINTS)) if r["joints"] is None else [f"{v:.5f}" for j in JOINTS for v in r["joints"][j]]
+            values = (
+                [""] * (3 * len(JOINTS))
+                if r["joints"] is None
+                else [f"{v:.5f}" for j in JOINTS for v in r["joints"][j]]
+            )
             writer.writerow([r["frame"], r["status"]] + values)
     return records

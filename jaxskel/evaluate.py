@@ -49,13 +49,19 @@ PAPER_TABLE1 = {
 PAPER_SEQUENCES = tuple(name for name in PAPER_TABLE1 if name != "Average")
 
 
-def joint_errors_mm(estimate: Float[np.ndarray, "F J 3"], truth: Float[np.ndarray, "F J 3"]) -> Float[np.ndarray, "F J"]:
+def joint_errors_mm(
+    estimate: Float[np.ndarray, "F J 3"], truth: Float[np.ndarray, "F J 3"]
+) -> Float[np.ndarray, "F J"]:
     """Per-frame, per-joint Euclidean error in millimetres (inputs in metres)."""
     return 1000.0 * np.linalg.norm(np.asarray(estimate) - np.asarray(truth), axis=-1)
 
 
-def summarize(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, statuses: Iterable[str] | None = None,
-              grids: Iterable[str] | None = None) -> dict:
+def summarize(
+    errors_mm: Float[np.ndarray, "F J"],
+    ok: np.ndarray,
+    statuses: Iterable[str] | None = None,
+    grids: Iterable[str] | None = None,
+) -> dict:
     """The metrics.json block of one sequence (or of all frames pooled).
 
     ``errors_mm`` rows of failed frames are ignored (they may hold NaN); ``ok`` marks frames with an
@@ -101,13 +107,17 @@ def _worst_joint_error(errors_mm: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return np.where(ok, finite.max(axis=1), np.inf)
 
 
-def all_joints_within_curve(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, thresholds=CURVE_THRESHOLDS_MM) -> np.ndarray:
+def all_joints_within_curve(
+    errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, thresholds=CURVE_THRESHOLDS_MM
+) -> np.ndarray:
     """Fig. 3b: share of frames whose every joint is within each threshold (failed frames never are)."""
     worst = _worst_joint_error(np.asarray(errors_mm, dtype=np.float64), np.asarray(ok, bool))
     return np.array([np.mean(worst <= t) if worst.size else 0.0 for t in thresholds])
 
 
-def joints_within_curve(errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, thresholds=CURVE_THRESHOLDS_MM) -> np.ndarray:
+def joints_within_curve(
+    errors_mm: Float[np.ndarray, "F J"], ok: np.ndarray, thresholds=CURVE_THRESHOLDS_MM
+) -> np.ndarray:
     """Fig. 3b as the paper plots it: share of all joint estimates (frames x joints) within each
     threshold; every joint of a failed frame, and a NaN error, is not within."""
     errors_mm = np.asarray(errors_mm, dtype=np.float64)
@@ -124,7 +134,9 @@ def build_metrics(per_sequence: Mapping[str, Mapping], timing_ms: Mapping[str, f
     for name, seq in per_sequence.items():
         sequences[name] = summarize(seq["errors_mm"], seq["ok"], seq.get("status"), seq.get("grid"))
     if per_sequence:
-        errors = np.concatenate([np.asarray(s["errors_mm"], dtype=np.float64).reshape(-1, len(JOINTS)) for s in per_sequence.values()])
+        errors = np.concatenate(
+            [np.asarray(s["errors_mm"], dtype=np.float64).reshape(-1, len(JOINTS)) for s in per_sequence.values()]
+        )
         ok = np.concatenate([np.asarray(s["ok"], dtype=bool) for s in per_sequence.values()])
         statuses = [st for s in per_sequence.values() for st in (s.get("status") or [])]
         grids = [g for s in per_sequence.values() for g in (s.get("grid") or [])]
@@ -180,7 +192,11 @@ def table1_rows(metrics: Mapping) -> list[dict]:
         return rows
     table1 = [n for n in names if n in PAPER_SEQUENCES]
     if len(table1) > 1:
-        label = "Average" if set(table1) == set(PAPER_SEQUENCES) else f"Average ({len(table1)} of {len(PAPER_SEQUENCES)} Table 1 sequences)"
+        label = (
+            "Average"
+            if set(table1) == set(PAPER_SEQUENCES)
+            else f"Average ({len(table1)} of {len(PAPER_SEQUENCES)} Table 1 sequences)"
+        )
         rows.append(_row(label, *_pooled(metrics, table1), paper_totals(table1), table1))
     if len(table1) < len(names):
         label = f"Average (all {len(names)} sequences)" if table1 else f"Average ({len(names)} sequences)"
@@ -210,7 +226,9 @@ def table1_markdown(metrics: Mapping) -> str:
         for joint in LIMB_JOINTS:
             cells.append(f"{row[joint]} ({row[joint + '_pct']:.1f}%)")
             if paper:
-                cells.append(f"{row['paper_' + joint]} ({row['paper_' + joint + '_pct']:.1f}%)" if "paper_frames" in row else "–")
+                cells.append(
+                    f"{row['paper_' + joint]} ({row['paper_' + joint + '_pct']:.1f}%)" if "paper_frames" in row else "–"
+                )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -223,5 +241,10 @@ def table1_csv(metrics: Mapping) -> str:
         keys += ["paper_frames"] + [f"paper_{j}{s}" for j in LIMB_JOINTS for s in ("", "_pct")]
     out = [",".join(keys)]
     for row in rows:
-        out.append(",".join("" if row.get(k) is None else (f"{row[k]:.3f}" if isinstance(row[k], float) else str(row[k])) for k in keys))
+        out.append(
+            ",".join(
+                "" if row.get(k) is None else (f"{row[k]:.3f}" if isinstance(row[k], float) else str(row[k]))
+                for k in keys
+            )
+        )
     return "\n".join(out) + "\n"

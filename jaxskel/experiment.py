@@ -32,8 +32,14 @@ def resolve(config: ExperimentConfig) -> ExperimentConfig:
     return dataclasses.replace(config, data=data)
 
 
-def run_config(path: Path, overrides=(), out_dir: Path | None = None, scheduler: str | None = None,
-               workers: int | None = None, progress: bool = True) -> dict:
+def run_config(
+    path: Path,
+    overrides=(),
+    out_dir: Path | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
     config = resolve(load_config(path, overrides))
     out = Path(out_dir) if out_dir is not None else Path("runs") / config.name
     if config.experiment == "sweep":
@@ -41,18 +47,25 @@ def run_config(path: Path, overrides=(), out_dir: Path | None = None, scheduler:
     return run_evaluation(config, out, scheduler=scheduler, workers=workers, progress=progress)
 
 
-def run_evaluation(config: ExperimentConfig, out: Path, scheduler=None, workers=None, progress=True,
-                   figures: bool = True) -> dict:
+def run_evaluation(
+    config: ExperimentConfig, out: Path, scheduler=None, workers=None, progress=True, figures: bool = True
+) -> dict:
     """Evaluate ``config`` into ``out``: metrics.json, frames/*.csv, Table 1 and figures."""
     out.mkdir(parents=True, exist_ok=True)
     _check_resumable(config, out)
     dump_config(config, out / "config.yaml")
-    per_sequence = batch.run_batch(config, out, workers=workers or config.workers, scheduler=scheduler, progress=progress)
+    per_sequence = batch.run_batch(
+        config, out, workers=workers or config.workers, scheduler=scheduler, progress=progress
+    )
     timing = batch.median_timing(per_sequence) if config.report_timing else {}
     metrics = evaluate.build_metrics(per_sequence, timing)
     _write_json(out / "metrics.json", metrics)
-    errors = [f"{name} frame {frame}: {message}" for name, seq in per_sequence.items()
-              for frame, message in zip(seq["frames"], seq["messages"], strict=True) if message]
+    errors = [
+        f"{name} frame {frame}: {message}"
+        for name, seq in per_sequence.items()
+        for frame, message in zip(seq["frames"], seq["messages"], strict=True)
+        if message
+    ]
     (out / "errors.txt").write_text("".join(e + "\n" for e in errors))
     (out / "table1.md").write_text(evaluate.table1_markdown(metrics))
     (out / "table1.csv").write_text(evaluate.table1_csv(metrics))
@@ -67,8 +80,9 @@ def _check_resumable(config: ExperimentConfig, out: Path) -> None:
     """A folder holding another config's partial results must not be mixed into this run."""
     previous = out / "config.yaml"
     if previous.is_file() and load_config(previous) != config:
-        raise ConfigError(f"{out} holds results of a different config; choose another --out or delete it",
-                          path=previous)
+        raise ConfigError(
+            f"{out} holds results of a different config; choose another --out or delete it", path=previous
+        )
 
 
 def _figures(config, out: Path, per_sequence: dict, metrics: dict) -> None:
@@ -81,24 +95,41 @@ def _figures(config, out: Path, per_sequence: dict, metrics: dict) -> None:
     for name, seq in per_sequence.items():
         if name == "13_18" or len(per_sequence) == 1:
             hand = JOINTS.index("HandL")
-            viz.fig4a_hand_over_time(seq["frames"] + 1, np.where(seq["ok"], seq["errors_mm"][:, hand], np.nan),
-                                     figures / f"fig4a_handL_{name}.png", sequence=name)
+            viz.fig4a_hand_over_time(
+                seq["frames"] + 1,
+                np.where(seq["ok"], seq["errors_mm"][:, hand], np.nan),
+                figures / f"fig4a_handL_{name}.png",
+                sequence=name,
+            )
     if metrics["timing_ms"]:
         viz.runtime_bars(metrics["timing_ms"], figures / "runtime.png", PAPER_TIMING_MS)
 
 
 def _print_summary(config, metrics, errors=()) -> None:
     total = metrics["total"]
-    print(f"\n{config.name}: {total['frames']} frames, {total['failed']} failed, statuses {total.get('status_counts', {})}, "
-          f"grids {total.get('grid_counts', {})}")
+    print(
+        f"\n{config.name}: {total['frames']} frames, {total['failed']} failed, statuses {total.get('status_counts', {})}, "
+        f"grids {total.get('grid_counts', {})}"
+    )
     if errors:
         print(f"{len(errors)} frames raised; first: {errors[0]}")
     print(evaluate.table1_markdown(metrics))
-    print("median error per joint [mm]: " + ", ".join(
-        f"{j} {total['joint_error_mm'][j]['median']:.0f}" for j in JOINTS if total["joint_error_mm"][j]["median"] is not None))
-    print("joints within 50 / 100 mm: {:.1%} / {:.1%}; frames with all joints within: {:.1%} / {:.1%}".format(
-        total["joints_within"]["50"], total["joints_within"]["100"],
-        total["all_joints_within"]["50"], total["all_joints_within"]["100"]))
+    print(
+        "median error per joint [mm]: "
+        + ", ".join(
+            f"{j} {total['joint_error_mm'][j]['median']:.0f}"
+            for j in JOINTS
+            if total["joint_error_mm"][j]["median"] is not None
+        )
+    )
+    print(
+        "joints within 50 / 100 mm: {:.1%} / {:.1%}; frames with all joints within: {:.1%} / {:.1%}".format(
+            total["joints_within"]["50"],
+            total["joints_within"]["100"],
+            total["all_joints_within"]["50"],
+            total["all_joints_within"]["100"],
+        )
+    )
     if metrics["timing_ms"]:
         print("median ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["timing_ms"].items()))
 
@@ -143,19 +174,27 @@ def run_sweep(config: ExperimentConfig, out: Path, scheduler=None, workers=None,
         metrics = run_evaluation(sub, folder, scheduler=scheduler, workers=workers, progress=progress, figures=False)
         total = metrics["total"]
         summary[label] = total
-        rows.append({
-            config.sweep.key: label,
-            "frames": total["frames"], "failed": total["failed"],
-            **{f"{j}_err_%": 100 * total["limb_error_rate"][j] for j in total["limb_error_rate"]},
-            "median_mm_max_joint": max(v["median"] for v in total["joint_error_mm"].values() if v["median"] is not None)
-            if total["evaluated"] else float("nan"),
-            "joints_within_50_%": 100 * total["joints_within"]["50"],
-            "joints_within_100_%": 100 * total["joints_within"]["100"],
-            "within_50_%": 100 * total["all_joints_within"]["50"],
-            "within_100_%": 100 * total["all_joints_within"]["100"],
-        })
+        rows.append(
+            {
+                config.sweep.key: label,
+                "frames": total["frames"],
+                "failed": total["failed"],
+                **{f"{j}_err_%": 100 * total["limb_error_rate"][j] for j in total["limb_error_rate"]},
+                "median_mm_max_joint": max(
+                    v["median"] for v in total["joint_error_mm"].values() if v["median"] is not None
+                )
+                if total["evaluated"]
+                else float("nan"),
+                "joints_within_50_%": 100 * total["joints_within"]["50"],
+                "joints_within_100_%": 100 * total["joints_within"]["100"],
+                "within_50_%": 100 * total["all_joints_within"]["50"],
+                "within_100_%": 100 * total["all_joints_within"]["100"],
+            }
+        )
     keys = list(rows[0])
-    (out / "summary.csv").write_text("\n".join([",".join(keys)] + [",".join(_fmt(r[k]) for k in keys) for r in rows]) + "\n")
+    (out / "summary.csv").write_text(
+        "\n".join([",".join(keys)] + [",".join(_fmt(r[k]) for k in keys) for r in rows]) + "\n"
+    )
     md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     md += ["| " + " | ".join(_fmt(r[k]) for k in keys) + " |" for r in rows]
     (out / "summary.md").write_text("\n".join(md) + "\n")

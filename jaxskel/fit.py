@@ -308,7 +308,7 @@ def _point_matrix(n_samples: int) -> np.ndarray:
     (B*K rows, bone-major), then the labelled joints (7), then all joints (15)."""
     t = (np.arange(n_samples) + 0.5) / n_samples
     eye = np.eye(N_BONES, dtype=np.float32)
-    samples = (_ANCESTORS[BONE_PARENT][:, None, :] + t[None, :, None] * eye[:, None, :])
+    samples = _ANCESTORS[BONE_PARENT][:, None, :] + t[None, :, None] * eye[:, None, :]
     return np.concatenate([samples.reshape(-1, N_BONES), _ANCESTORS[LABEL_JOINT], _ANCESTORS]).astype(np.float32)
 
 
@@ -317,7 +317,7 @@ def _points(y, lengths, chart, n_samples: int):
     (see :func:`_chart`, :func:`_point_matrix`), coordinates first. Everything in the solve is laid
     out coordinates-first: XLA's CPU kernels for a trailing axis of 3 are several times slower."""
     u, t, s = chart
-    pelvis, a, c = y[:3], y[3:3 + N_BONES], y[3 + N_BONES:]
+    pelvis, a, c = y[:3], y[3 : 3 + N_BONES], y[3 + N_BONES :]
     # The exponential map: turn u by |w| towards w = a t + c s. Uniform up to half a turn, where
     # normalize(u + w) flattens out near a quarter turn and slows the solve.
     # The series below 1e-8 rad^2 keeps the derivatives finite at w = 0, the starting point.
@@ -398,16 +398,17 @@ def _bone_residual_jvp(primals, tangents):
     zero = jax.tree.map(jnp.zeros_like, out)
     tangent = zero
     if not isinstance(ds, SymbolicZero):
-        tangent = jax.tree.map(
-            lambda m: m[0] * ds[0][None] + m[1] * ds[1][None] + m[2] * ds[2][None], per_sample)
+        tangent = jax.tree.map(lambda m: m[0] * ds[0][None] + m[1] * ds[1][None] + m[2] * ds[2][None], per_sample)
     if not all(isinstance(t, SymbolicZero) for t in drest):
+
         def of_rest(*r):
             return _bone_residual_plain(samples, *r)
 
-        drest = [jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t
-                 for p, t in zip(rest, drest)]
-        drest = [t if jnp.issubdtype(p.dtype, jnp.inexact) else np.zeros(p.shape, jax.dtypes.float0)
-                 for p, t in zip(rest, drest)]
+        drest = [jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t for p, t in zip(rest, drest)]
+        drest = [
+            t if jnp.issubdtype(p.dtype, jnp.inexact) else np.zeros(p.shape, jax.dtypes.float0)
+            for p, t in zip(rest, drest)
+        ]
         _, extra = jax.jvp(of_rest, tuple(rest), tuple(drest))
         tangent = jax.tree.map(jnp.add, tangent, extra)
     return out, tangent
@@ -417,15 +418,20 @@ def _residual_parts(y, args: _Args, n_samples: int):
     pts = _points(y, args.lengths, args.chart, n_samples)
     n_bone = N_BONES * n_samples
     samples = pts[:, :n_bone].reshape(3, N_BONES, n_samples)
-    bone_res, bone_vec = _bone_residual(samples, args.cand_a, args.cand_ab, args.cand_inv,
-                                        args.cand_valid, args.bone_w, args.huber_delta)
-    label_vec = pts[:, n_bone:n_bone + N_LABELS] - args.labels
+    bone_res, bone_vec = _bone_residual(
+        samples, args.cand_a, args.cand_ab, args.cand_inv, args.cand_valid, args.bone_w, args.huber_delta
+    )
+    label_vec = pts[:, n_bone : n_bone + N_LABELS] - args.labels
     g = _huber_factor(label_vec[0] ** 2 + label_vec[1] ** 2 + label_vec[2] ** 2, args.huber_delta)
     label_res = label_vec * (g * args.label_w)[None]
-    joints = pts[:, n_bone + N_LABELS:].T
+    joints = pts[:, n_bone + N_LABELS :].T
     girdle_res = args.girdle_weight * (joints[_GIRDLE_JOINT] - joints[_GIRDLE_ANCHOR] - args.girdle_offsets)
     elbow_res = args.elbow_w[:, None] * (joints[ELBOWS] - args.elbow_hold)
-    return joints, bone_vec, (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1), elbow_res.reshape(-1))
+    return (
+        joints,
+        bone_vec,
+        (bone_res.reshape(-1), label_res.reshape(-1), girdle_res.reshape(-1), elbow_res.reshape(-1)),
+    )
 
 
 def _make_solver(params: FitParams):
@@ -433,8 +439,9 @@ def _make_solver(params: FitParams):
     # The normal equations (31 x 31, Cholesky) rather than QR of the stacked Jacobian: cheaper per
     # step on CPU; Levenberg-Marquardt's damping keeps them positive definite.
     linear = lx.Normal(lx.Cholesky()) if params.linear_solver == "cholesky" else lx.QR()
-    cls = {"levenberg_marquardt": optx.LevenbergMarquardt, "gauss_newton": optx.GaussNewton,
-           "dogleg": optx.Dogleg}[params.solver]
+    cls = {"levenberg_marquardt": optx.LevenbergMarquardt, "gauss_newton": optx.GaussNewton, "dogleg": optx.Dogleg}[
+        params.solver
+    ]
     return cls(rtol=params.rtol, atol=params.atol * _RESIDUAL_SCALE, linear_solver=linear)
 
 
@@ -470,18 +477,29 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
     else:
         allowed = jnp.broadcast_to(valid[None, :], (N_BONES, seg_a.shape[0]))
         free = jnp.ones(N_BONES, bool)
-    elbow_w = jnp.where(free[ELBOW_BONES], 0.0,
-                        params.elbow_hold_weight * params.bone_weight * _RESIDUAL_SCALE * jnp.any(valid)).astype(dtype)
+    elbow_w = jnp.where(
+        free[ELBOW_BONES], 0.0, params.elbow_hold_weight * params.bone_weight * _RESIDUAL_SCALE * jnp.any(valid)
+    ).astype(dtype)
     cand, cand_valid = _candidate_edges(init_joints, seg_a, allowed, n_cand)
     cand_a = seg_a.T[:, cand]  # (3, B, C)
     cand_ab = seg_b.T[:, cand] - cand_a
     cand_inv = 1.0 / jnp.maximum(cand_ab[0] ** 2 + cand_ab[1] ** 2 + cand_ab[2] ** 2, 1e-12)
-    args = _Args(cand_a, cand_ab, cand_inv, cand_valid, lengths, labels.T, label_w, bone_w,
-                 jnp.asarray(params.huber_delta, dtype),
-                 jax.lax.stop_gradient(_chart(init_joints)),
-                 jax.lax.stop_gradient(init_joints[_GIRDLE_JOINT] - init_joints[_GIRDLE_ANCHOR]),
-                 jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype),
-                 jax.lax.stop_gradient(init_joints[ELBOWS]), elbow_w)
+    args = _Args(
+        cand_a,
+        cand_ab,
+        cand_inv,
+        cand_valid,
+        lengths,
+        labels.T,
+        label_w,
+        bone_w,
+        jnp.asarray(params.huber_delta, dtype),
+        jax.lax.stop_gradient(_chart(init_joints)),
+        jax.lax.stop_gradient(init_joints[_GIRDLE_JOINT] - init_joints[_GIRDLE_ANCHOR]),
+        jnp.asarray(params.girdle_prior_weight * _RESIDUAL_SCALE, dtype),
+        jax.lax.stop_gradient(init_joints[ELBOWS]),
+        elbow_w,
+    )
     y0 = jnp.concatenate([init_joints[PELVIS], jnp.zeros(2 * N_BONES, dtype)])
     return args, y0
 
@@ -496,8 +514,13 @@ def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, par
         return jnp.concatenate(_residual_parts(y, a, k)[2])
 
     sol = optx.least_squares(
-        residuals, _make_solver(params), y0, args,
-        max_steps=params.max_steps, throw=False, adjoint=optx.ImplicitAdjoint(),
+        residuals,
+        _make_solver(params),
+        y0,
+        args,
+        max_steps=params.max_steps,
+        throw=False,
+        adjoint=optx.ImplicitAdjoint(),
     )
     joints, bone_vec, parts = _residual_parts(sol.value, args, k)
     loss = 0.5 * sum(jnp.sum(p * p) for p in parts) / _RESIDUAL_SCALE**2
@@ -519,13 +542,12 @@ labelled (7,3), label_mask (7,) bool, params) -> FitResult``. Use inside your ow
 _fit_batch_jit = jax.jit(jax.vmap(_fit_one, in_axes=(0, None, 0, 0, 0, None)))
 
 
-
 def fit_skeleton(
     graph: PaddedGraph,
-    template: Template | Float[ArrayLike, "B"],
+    template: Template | Float[ArrayLike, B],
     init_joints: Float[ArrayLike, "J 3"],
     labelled: Float[ArrayLike, "7 3"],
-    label_mask: Bool[ArrayLike, "7"] | None = None,
+    label_mask: Bool[ArrayLike, 7] | None = None,
     params: FitParams = FitParams(),
 ) -> FitResult:
     """Refine one frame's skeleton so that its bones lie on the skeletal graph (paper §3.3).
@@ -546,8 +568,14 @@ def fit_skeleton(
     parameters; see :func:`fit_joints` for use inside your own ``jit``/``vmap``/``grad``.
     """
     check_graph(graph)
-    return fit_joints(graph, bone_lengths_of(template), check_array(init_joints, (N_JOINTS, 3), "init_joints"),
-                      check_array(labelled, (N_LABELS, 3), "labelled"), mask_or_default(label_mask), params)
+    return fit_joints(
+        graph,
+        bone_lengths_of(template),
+        check_array(init_joints, (N_JOINTS, 3), "init_joints"),
+        check_array(labelled, (N_LABELS, 3), "labelled"),
+        mask_or_default(label_mask),
+        params,
+    )
 
 
 @jax.jit
@@ -560,11 +588,11 @@ def fit_from_labels(
     graph: PaddedGraph,
     template: Template,
     labelled: Float[ArrayLike, "7 3"],
-    label_mask: Bool[ArrayLike, "7"] | None = None,
+    label_mask: Bool[ArrayLike, 7] | None = None,
     params: FitParams = FitParams(),
     *,
-    left_axis: Float[ArrayLike, "3"] | None = None,
-    shoulder_axis: Float[ArrayLike, "3"] | None = None,
+    left_axis: Float[ArrayLike, 3] | None = None,
+    shoulder_axis: Float[ArrayLike, 3] | None = None,
     init_params: InitParams = InitParams(),
 ) -> tuple[Float[Array, "J 3"], FitResult]:
     """:func:`jaxskel.fit_init.init_joints_from_labels` (with the graph) then :func:`fit_skeleton`,
@@ -581,8 +609,9 @@ def fit_from_labels(
     labelled, mask, rest, left, shoulders = init_inputs(labelled, label_mask, template, left_axis, shoulder_axis)
     if not isinstance(init_params, InitParams):
         raise InputError(f"init_params: expected an InitParams, got {type(init_params).__name__}")
-    return _fit_from_labels_jit(graph, template_lengths(template), rest, labelled, mask, left, shoulders, params,
-                                init_params)
+    return _fit_from_labels_jit(
+        graph, template_lengths(template), rest, labelled, mask, left, shoulders, params, init_params
+    )
 
 
 def _fit_mapped(graphs, lengths, init_joints, labelled, label_mask, params):
@@ -598,7 +627,7 @@ _fit_map_jit = jax.jit(_fit_mapped)
 
 def fit_batch(
     graphs: PaddedGraph,
-    template: Template | Float[ArrayLike, "B"],
+    template: Template | Float[ArrayLike, B],
     init_joints: Float[ArrayLike, "F J 3"],
     labelled: Float[ArrayLike, "F 7 3"],
     label_mask: Bool[ArrayLike, "F 7"] | None = None,
@@ -621,8 +650,10 @@ def fit_batch(
     labelled = check_array(labelled, (N_LABELS, 3), "labelled", 1)
     n = graphs.positions.shape[0]
     if init_joints.shape[0] != n or labelled.shape[0] != n:
-        raise InputError(f"fit_batch: frame counts differ: graphs {n}, init_joints {init_joints.shape[0]}, "
-                         f"labelled {labelled.shape[0]}")
+        raise InputError(
+            f"fit_batch: frame counts differ: graphs {n}, init_joints {init_joints.shape[0]}, "
+            f"labelled {labelled.shape[0]}"
+        )
     mask = mask_or_default(label_mask, (n,))
     run = _fit_batch_jit if vectorize else _fit_map_jit
     return run(graphs, bone_lengths_of(template), init_joints, labelled, mask, params)
@@ -693,6 +724,10 @@ def sample_graph_from_joints(
     parent[:count] = parents
     mask = np.zeros(max_nodes, bool)
     mask[:count] = True
-    graph = PaddedGraph(positions=jnp.asarray(pos), parent=jnp.asarray(parent), mask=jnp.asarray(mask),
-                        radius=jnp.asarray(np.where(mask, 0.05, 0.0).astype(np.float32)))
+    graph = PaddedGraph(
+        positions=jnp.asarray(pos),
+        parent=jnp.asarray(parent),
+        mask=jnp.asarray(mask),
+        radius=jnp.asarray(np.where(mask, 0.05, 0.0).astype(np.float32)),
+    )
     return SyntheticGraph(graph, np.array([node_of_joint[j] for j in LABEL_JOINT.tolist()], np.int32))

@@ -35,9 +35,13 @@ LABEL_JOINT = np.array([JOINT_INDEX[j] for j in LABELLED_JOINTS], dtype=np.int32
 # The upper arms and forearms.
 ARM_BONES = np.array([JOINTS[c][:-1] in ("Elbow", "Hand") for _, c in BONES])
 # Each arm bone's arm: its upper arm and forearm (other bones: the left arm's, unused).
-ARM_OF_BONE = np.array([[BONE_TO["Elbow" + side], BONE_TO["Hand" + side]]
-                        for side in (JOINTS[c][-1] if ARM_BONES[b] else "L" for b, (_, c) in enumerate(BONES))],
-                       np.int32)
+ARM_OF_BONE = np.array(
+    [
+        [BONE_TO["Elbow" + side], BONE_TO["Hand" + side]]
+        for side in (JOINTS[c][-1] if ARM_BONES[b] else "L" for b, (_, c) in enumerate(BONES))
+    ],
+    np.int32,
+)
 # The trunk: the graph path between the Head and Pelvis labels.
 TRUNK = np.array([LABELLED_JOINTS.index("Head"), LABELLED_JOINTS.index("Pelvis")], np.int32)
 ELBOWS = np.array([JOINT_INDEX["ElbowL"], JOINT_INDEX["ElbowR"]])
@@ -84,8 +88,11 @@ def root_paths(parent, mask, nodes):
     m = parent.shape[0]
     words = (m + 31) // 32
     idx = jnp.arange(m, dtype=jnp.uint32)
-    own = jnp.where(jnp.arange(words, dtype=jnp.uint32)[None, :] == (idx // 32)[:, None],
-                    jnp.left_shift(jnp.uint32(1), idx % 32)[:, None], jnp.uint32(0))  # (M, words)
+    own = jnp.where(
+        jnp.arange(words, dtype=jnp.uint32)[None, :] == (idx // 32)[:, None],
+        jnp.left_shift(jnp.uint32(1), idx % 32)[:, None],
+        jnp.uint32(0),
+    )  # (M, words)
     up = jnp.where(mask & (parent >= 0), parent, -1)
 
     def double(_, state):

@@ -113,8 +113,10 @@ class InitParams(eqx.Module):
     """Weight of the depth term against the height term (m per m) in that choice. Usual 0.5-2."""
 
     def __check_init__(self):
-        counts = {name: getattr(self, name) for name in
-                  ("samples_per_bone", "n_bends", "n_yaw", "n_coarse_bends", "n_hang_bends")}
+        counts = {
+            name: getattr(self, name)
+            for name in ("samples_per_bone", "n_bends", "n_yaw", "n_coarse_bends", "n_hang_bends")
+        }
         bad = {name: n for name, n in counts.items() if not isinstance(n, (int, np.integer)) or int(n) < 1}
         if bad:
             raise InputError(f"InitParams: expected integer counts >= 1, got {bad}")
@@ -125,8 +127,12 @@ class InitParams(eqx.Module):
 
 _LIMBS = tuple(
     tuple(JOINT_INDEX[j] for j in chain)
-    for chain in (("ShoulderL", "ElbowL", "HandL"), ("ShoulderR", "ElbowR", "HandR"),
-                  ("HipL", "KneeL", "FootL"), ("HipR", "KneeR", "FootR"))
+    for chain in (
+        ("ShoulderL", "ElbowL", "HandL"),
+        ("ShoulderR", "ElbowR", "HandR"),
+        ("HipL", "KneeL", "FootL"),
+        ("HipR", "KneeR", "FootR"),
+    )
 )
 _BONE_OF_CHILD = {c: b for b, (_, c) in enumerate(BONES)}
 _LABEL_OF_JOINT = {j: i for i, j in enumerate(LABEL_JOINT.tolist())}
@@ -164,8 +170,7 @@ def _any_perpendicular(n):
 
 def _rotate_about(v, axis, angle):
     """Rodrigues' rotation of v about the unit axis."""
-    return (v * jnp.cos(angle) + jnp.cross(axis, v) * jnp.sin(angle)
-            + axis * jnp.dot(axis, v) * (1.0 - jnp.cos(angle)))
+    return v * jnp.cos(angle) + jnp.cross(axis, v) * jnp.sin(angle) + axis * jnp.dot(axis, v) * (1.0 - jnp.cos(angle))
 
 
 def _nearest_node_d2(points, nodes):
@@ -210,13 +215,22 @@ def _place_torso(lab, mask, rest):
     pelvis_l, has_pelvis = label("Pelvis")
     # Missing torso labels: place the rest pose by whatever torso label there is.
     rest_rel = rest - rest[PELVIS][None, :]
-    anchor = jnp.where(has_pelvis, pelvis_l,
-                       jnp.where(has_neck, neck_l - rest_rel[JOINT_INDEX["Neck"]],
-                                 jnp.where(has_head, head - rest_rel[JOINT_INDEX["Head"]],
-                                           rest[PELVIS])))
+    anchor = jnp.where(
+        has_pelvis,
+        pelvis_l,
+        jnp.where(
+            has_neck,
+            neck_l - rest_rel[JOINT_INDEX["Neck"]],
+            jnp.where(has_head, head - rest_rel[JOINT_INDEX["Head"]], rest[PELVIS]),
+        ),
+    )
     neck_target = jnp.where(has_neck, neck_l, anchor + rest_rel[JOINT_INDEX["Neck"]])
-    side = (rest[JOINT_INDEX["ShoulderL"]] - rest[JOINT_INDEX["ShoulderR"]]
-            + rest[JOINT_INDEX["HipL"]] - rest[JOINT_INDEX["HipR"]])
+    side = (
+        rest[JOINT_INDEX["ShoulderL"]]
+        - rest[JOINT_INDEX["ShoulderR"]]
+        + rest[JOINT_INDEX["HipL"]]
+        - rest[JOINT_INDEX["HipR"]]
+    )
     up_r = _unit(rest_rel[JOINT_INDEX["Neck"]], jnp.array([0.0, 0.0, 1.0], dtype))
     lat_r = _orthogonal_unit(side, up_r, _any_perpendicular(up_r))
     fwd_r = jnp.cross(up_r, lat_r)
@@ -300,8 +314,10 @@ def _pose(body: _Body, lat, bends):
 
     head, has_head = lab[LABELLED_JOINTS.index("Head")], mask[LABELLED_JOINTS.index("Head")]
     place(JOINT_INDEX["Neck"], body.neck_target - body.anchor)
-    place(JOINT_INDEX["Head"], jnp.where(has_head, head - joints[JOINT_INDEX["Neck"]],
-                                         rest_dir[_BONE_OF_CHILD[JOINT_INDEX["Head"]]]))
+    place(
+        JOINT_INDEX["Head"],
+        jnp.where(has_head, head - joints[JOINT_INDEX["Neck"]], rest_dir[_BONE_OF_CHILD[JOINT_INDEX["Head"]]]),
+    )
     for root, _, _ in _LIMBS:
         place(root, rest_dir[_BONE_OF_CHILD[root]])
     # Two-bone inverse kinematics towards the labelled end node (the rest pose's end when it is
@@ -455,8 +471,16 @@ def _hang_elbows(body: _Body, scene: _Scene, params: InitParams, lat, bends, ben
 # The initialisation
 
 
-def init_one(labelled, label_mask, rest, lengths, graph: PaddedGraph | None, left_axis=None, shoulder_axis=None,
-             params: InitParams = InitParams()):
+def init_one(
+    labelled,
+    label_mask,
+    rest,
+    lengths,
+    graph: PaddedGraph | None,
+    left_axis=None,
+    shoulder_axis=None,
+    params: InitParams = InitParams(),
+):
     """The initial joints (15, 3) of one frame from arrays, unchecked, for use inside ``jit``:
     labelled (7, 3), label_mask (7,) bool, the template's rest pose (15, 3) and bone lengths (14,),
     the graph (or None: the template's bends), the left and shoulder axes (3,) (zeros or None:
@@ -498,11 +522,11 @@ def init_joints_from_labels(
     labelled: Float[ArrayLike, "7 3"],
     template: Template,
     graph: PaddedGraph | None = None,
-    label_mask: Bool[ArrayLike, "7"] | None = None,
+    label_mask: Bool[ArrayLike, 7] | None = None,
     *,
-    bone_lengths: Float[ArrayLike, "B"] | None = None,
-    left_axis: Float[ArrayLike, "3"] | None = None,
-    shoulder_axis: Float[ArrayLike, "3"] | None = None,
+    bone_lengths: Float[ArrayLike, B] | None = None,
+    left_axis: Float[ArrayLike, 3] | None = None,
+    shoulder_axis: Float[ArrayLike, 3] | None = None,
     init_params: InitParams = InitParams(),
 ) -> Float[Array, "J 3"]:
     """Initial joints (15, 3) m from the seven labelled nodes (paper §3.3).

@@ -39,15 +39,15 @@ class Geodesics(NamedTuple):
     root). ``valid`` (): the real nodes form one tree rooted at node 0 with in-range parents.
     """
 
-    depth: Float[Array, "M"]
+    depth: Float[Array, M]
     ancestors: Bool[Array, "M M"]
-    end_nodes: Int[Array, "N"]
-    end_mask: Bool[Array, "N"]
+    end_nodes: Int[Array, N]
+    end_mask: Bool[Array, N]
     count: Int[Array, ""]
     num_end_nodes: Int[Array, ""]
     node_to_end: Float[Array, "M N"]
     end_matrix: Float[Array, "N N"]
-    branch_length: Float[Array, "M"]
+    branch_length: Float[Array, M]
     valid: Bool[Array, ""]
 
 
@@ -145,8 +145,9 @@ def tree_geodesics(graph: PaddedGraph, max_end_nodes: int, root_always_end: bool
     is_branch = mask & ((degree >= 3) | (index == 0))
     branch_depth = depth[_nearest_marked(tree.parent, is_branch)]  # an end node is not a branch node
     root_branch = jnp.min(jnp.where(mask & (degree >= 3), depth, jnp.inf))
-    branch_length = jnp.where(index == 0, jnp.where(jnp.isfinite(root_branch), root_branch, jnp.max(depth)),
-                              depth - branch_depth)
+    branch_length = jnp.where(
+        index == 0, jnp.where(jnp.isfinite(root_branch), root_branch, jnp.max(depth)), depth - branch_depth
+    )
     branch_length = jnp.where(is_end, branch_length, 0.0)
 
     n = max_end_nodes
@@ -167,9 +168,16 @@ def tree_geodesics(graph: PaddedGraph, max_end_nodes: int, root_always_end: bool
     node_to_end = jnp.where(mask[:, None] & end_mask[None, :], node_to_end, 0.0)
     end_matrix = jnp.where(end_mask[:, None], node_to_end[safe_ends], 0.0)
     return Geodesics(
-        depth=depth, ancestors=tree.ancestors, end_nodes=jnp.where(end_mask, ends, -1).astype(jnp.int32),
-        end_mask=end_mask, count=jnp.sum(end_mask).astype(jnp.int32), num_end_nodes=num_end,
-        node_to_end=node_to_end, end_matrix=end_matrix, branch_length=branch_length, valid=tree.valid,
+        depth=depth,
+        ancestors=tree.ancestors,
+        end_nodes=jnp.where(end_mask, ends, -1).astype(jnp.int32),
+        end_mask=end_mask,
+        count=jnp.sum(end_mask).astype(jnp.int32),
+        num_end_nodes=num_end,
+        node_to_end=node_to_end,
+        end_matrix=end_matrix,
+        branch_length=branch_length,
+        valid=tree.valid,
     )
 
 
@@ -201,4 +209,3 @@ def graph_geodesics(graph: PaddedGraph, max_end_nodes: int = 16, root_always_end
     if int(max_end_nodes) < 1:
         raise InputError(f"max_end_nodes: expected a positive integer, got {max_end_nodes}")
     return _graph_geodesics_jit(graph, int(max_end_nodes), bool(root_always_end))
-

@@ -27,9 +27,9 @@ class PaddedGraph(NamedTuple):
     """
 
     positions: Float[Array, "M 3"]
-    parent: Int[Array, "M"]
-    mask: Bool[Array, "M"]
-    radius: Float[Array, "M"]
+    parent: Int[Array, M]
+    mask: Bool[Array, M]
+    radius: Float[Array, M]
 
 
 # The padded size the jitted stages use unless told otherwise: the paper's graphs have about 10^2
@@ -71,10 +71,10 @@ class SkeletalGraph:
     """
 
     positions: Float[np.ndarray, "N 3"]
-    parent: Int[np.ndarray, "N"]
-    radius: Float[np.ndarray, "N"]
+    parent: Int[np.ndarray, N]
+    radius: Float[np.ndarray, N]
     voxels: Int[np.ndarray, "V 3"] = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.int64))
-    node_of_voxel: Int[np.ndarray, "V"] = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    node_of_voxel: Int[np.ndarray, V] = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     end_contacts: Int[np.ndarray, "K 2"] = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
     def __post_init__(self):
@@ -90,27 +90,39 @@ class SkeletalGraph:
         if parent.shape != (n,) or radius.shape != (n,):
             raise InputError(
                 f"SkeletalGraph: parent and radius must have shape ({n},) like positions, got "
-                f"parent {describe_array(self.parent)}, radius {describe_array(self.radius)}")
+                f"parent {describe_array(self.parent)}, radius {describe_array(self.radius)}"
+            )
         if not np.all(np.isfinite(positions)) or not np.all(np.isfinite(radius)):
             raise InputError("SkeletalGraph: positions and radius must be finite")
         if node_of_voxel.shape[0] != voxels.shape[0]:
             raise InputError(
                 f"SkeletalGraph: node_of_voxel must have one entry per voxel ({voxels.shape[0]}), got "
-                f"{describe_array(self.node_of_voxel)}")
+                f"{describe_array(self.node_of_voxel)}"
+            )
         if n > 0:
             _check_tree(parent)
         if node_of_voxel.size and (node_of_voxel.min() < -1 or node_of_voxel.max() >= n):
-            raise InputError(f"SkeletalGraph.node_of_voxel: expected values in [-1, {n}), got "
-                             f"[{node_of_voxel.min()}, {node_of_voxel.max()}]")
+            raise InputError(
+                f"SkeletalGraph.node_of_voxel: expected values in [-1, {n}), got "
+                f"[{node_of_voxel.min()}, {node_of_voxel.max()}]"
+            )
         if contacts.size == 0:
             contacts = contacts.reshape(0, 2)
         if contacts.ndim != 2 or contacts.shape[1] != 2:
-            raise InputError(f"SkeletalGraph.end_contacts: expected a (K, 2) array of node pairs, got "
-                             f"{describe_array(self.end_contacts)}")
+            raise InputError(
+                f"SkeletalGraph.end_contacts: expected a (K, 2) array of node pairs, got "
+                f"{describe_array(self.end_contacts)}"
+            )
         if contacts.size and (contacts.min() < 0 or contacts.max() >= n or np.any(contacts[:, 0] == contacts[:, 1])):
             raise InputError(f"SkeletalGraph.end_contacts: expected pairs of two different nodes in [0, {n})")
-        for name, value in (("positions", positions), ("parent", parent), ("radius", radius),
-                            ("voxels", voxels), ("node_of_voxel", node_of_voxel), ("end_contacts", contacts)):
+        for name, value in (
+            ("positions", positions),
+            ("parent", parent),
+            ("radius", radius),
+            ("voxels", voxels),
+            ("node_of_voxel", node_of_voxel),
+            ("end_contacts", contacts),
+        ):
             object.__setattr__(self, name, value)
 
     # ------------------------------------------------------------------ structure
@@ -121,17 +133,17 @@ class SkeletalGraph:
     def __len__(self) -> int:
         return self.n_nodes
 
-    def degree(self) -> Int[np.ndarray, "N"]:
+    def degree(self) -> Int[np.ndarray, N]:
         """Number of edges at each node (children plus the parent link)."""
         has_parent = self.parent >= 0
         return np.bincount(self.parent[has_parent], minlength=self.n_nodes) + has_parent
 
-    def end_nodes(self) -> Int[np.ndarray, "E"]:
+    def end_nodes(self) -> Int[np.ndarray, E]:
         """Nodes of degree <= 1, in increasing index. The root is one when it has one child (the head);
         a graph of a single node has that node as its only end node."""
         return np.flatnonzero(self.degree() <= 1)
 
-    def branch_nodes(self) -> Int[np.ndarray, "E"]:
+    def branch_nodes(self) -> Int[np.ndarray, E]:
         """Nodes of degree >= 3, in increasing index."""
         return np.flatnonzero(self.degree() >= 3)
 
@@ -140,18 +152,18 @@ class SkeletalGraph:
         child = np.flatnonzero(self.parent >= 0)
         return np.stack([child, self.parent[child]], axis=1)
 
-    def edge_lengths(self) -> Float[np.ndarray, "E"]:
+    def edge_lengths(self) -> Float[np.ndarray, E]:
         """Euclidean length (metres) of each edge of ``edges()``."""
         e = self.edges()
         return np.linalg.norm(self.positions[e[:, 0]] - self.positions[e[:, 1]], axis=1)
 
-    def depth_order(self) -> Int[np.ndarray, "N"]:
+    def depth_order(self) -> Int[np.ndarray, N]:
         """The nodes ordered so that every parent comes before its children."""
         if np.all(self.parent[1:] < np.arange(1, self.n_nodes)):
             return np.arange(self.n_nodes)
         return np.argsort(_depths(self.parent), kind="stable")
 
-    def root_distances(self) -> Float[np.ndarray, "N"]:
+    def root_distances(self) -> Float[np.ndarray, N]:
         """Path length (metres, along the edges) from the root to every node."""
         dist = np.zeros(self.n_nodes)
         step = np.zeros(self.n_nodes)
@@ -161,7 +173,7 @@ class SkeletalGraph:
             dist[i] = dist[self.parent[i]] + step[i]
         return dist
 
-    def path(self, a: int | np.integer, b: int | np.integer) -> Int[np.ndarray, "P"]:
+    def path(self, a: int | np.integer, b: int | np.integer) -> Int[np.ndarray, P]:
         """Nodes on the tree path from ``a`` to ``b`` (both included)."""
         a, b = self._node(a, "a"), self._node(b, "b")
         up_a, up_b = self._ancestors(a), self._ancestors(b)
@@ -201,7 +213,8 @@ class SkeletalGraph:
         if n > max_nodes:
             raise InputError(
                 f"to_padded: the graph has {n} nodes, more than max_nodes={max_nodes}; prune it first "
-                f"(prune_graph) or pass a larger max_nodes")
+                f"(prune_graph) or pass a larger max_nodes"
+            )
         positions = np.zeros((max_nodes, 3), np.float32)
         positions[:n] = self.positions
         parent = np.full(max_nodes, -1, np.int32)
@@ -213,7 +226,7 @@ class SkeletalGraph:
         return PaddedGraph(jnp.asarray(positions), jnp.asarray(parent), jnp.asarray(mask), jnp.asarray(radius))
 
     @classmethod
-    def from_padded(cls, padded: PaddedGraph) -> "SkeletalGraph":
+    def from_padded(cls, padded: PaddedGraph) -> SkeletalGraph:
         """The graph of a ``PaddedGraph``: its masked rows, renumbered in row order (so a graph from
         ``to_padded`` comes back with the same indices). Voxels are not part of the padded form, so
         the result has none. Raises ``InputError`` if a real node's parent is a padding row."""
@@ -226,7 +239,8 @@ class SkeletalGraph:
             raise InputError(
                 f"from_padded: expected positions (M,3), parent (M,), mask (M,), radius (M,); got "
                 f"{describe_array(padded.positions)}, {describe_array(padded.parent)}, "
-                f"{describe_array(padded.mask)}, {describe_array(padded.radius)}")
+                f"{describe_array(padded.mask)}, {describe_array(padded.radius)}"
+            )
         real = np.flatnonzero(mask)
         new_index = np.full(m + 1, -1, np.int64)  # the extra slot maps parent -1 to -1
         new_index[real] = np.arange(real.size)
@@ -264,7 +278,9 @@ def _check_tree(parent: np.ndarray) -> None:
         bad = np.flatnonzero((rest < 0) | (rest >= n))
         if bad.size:
             i = bad[0] + 1
-            raise InputError(f"SkeletalGraph.parent: node {i} has parent {parent[i]}; every node but the root "
-                             f"needs a parent in [0, {n})")
+            raise InputError(
+                f"SkeletalGraph.parent: node {i} has parent {parent[i]}; every node but the root "
+                f"needs a parent in [0, {n})"
+            )
         if np.any(rest >= np.arange(1, n)) and np.any(_depths(parent) < 0):
             raise InputError("SkeletalGraph.parent: the parent links contain a cycle (not a tree rooted at node 0)")

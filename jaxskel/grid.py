@@ -20,7 +20,9 @@ PAPER_SHAPE = (96, 96, 128)
 PAPER_VOXEL_SIZE = 0.015
 
 #: The 26 neighbour offsets of a voxel (or of a block of voxels), (26, 3).
-NEIGHBOURS_26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)])
+NEIGHBOURS_26 = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)]
+)
 
 
 def _is_real(value) -> bool:
@@ -51,7 +53,9 @@ class GridSpec:
         if shape is None or not all(math.isfinite(s) and s == int(s) and s > 0 for s in shape):
             raise InputError(f"GridSpec.shape: expected three positive integers, got {self.shape!r}")
         if not (_is_real(self.voxel_size) and math.isfinite(self.voxel_size) and self.voxel_size > 0):
-            raise InputError(f"GridSpec.voxel_size: expected a positive finite number of metres, got {self.voxel_size!r}")
+            raise InputError(
+                f"GridSpec.voxel_size: expected a positive finite number of metres, got {self.voxel_size!r}"
+            )
         origin = _three(self.origin)
         if origin is None or not all(math.isfinite(o) for o in origin):
             raise InputError(f"GridSpec.origin: expected three finite numbers of metres, got {self.origin!r}")
@@ -68,21 +72,25 @@ class GridSpec:
     def n_voxels(self) -> int:
         return int(np.prod(self.shape))
 
-    def with_origin(self, origin) -> "GridSpec":
+    def with_origin(self, origin) -> GridSpec:
         return dataclasses.replace(self, origin=tuple(float(o) for o in origin))
 
-    def centered_at(self, center_xy, floor_z: float = 0.0) -> "GridSpec":
+    def centered_at(self, center_xy, floor_z: float = 0.0) -> GridSpec:
         """The same grid placed with its xy centre at ``center_xy`` and its bottom at ``floor_z``."""
         ex, ey, _ = self.extent
         return self.with_origin((center_xy[0] - ex / 2, center_xy[1] - ey / 2, floor_z))
 
-    def index_to_world(self, index: Int[np.ndarray, "*batch 3"] | Float[np.ndarray, "*batch 3"]) -> Float[np.ndarray, "*batch 3"]:
+    def index_to_world(
+        self, index: Int[np.ndarray, "*batch 3"] | Float[np.ndarray, "*batch 3"]
+    ) -> Float[np.ndarray, "*batch 3"]:
         """Voxel index (integer or fractional) -> world position of that voxel's centre."""
         return np.asarray(self.origin) + (np.asarray(index, dtype=np.float64) + 0.5) * self.voxel_size
 
     def world_to_index(self, points: Float[np.ndarray, "*batch 3"]) -> Int[np.ndarray, "*batch 3"]:
         """World position -> index of the voxel containing it (may lie outside the grid)."""
-        return np.floor((np.asarray(points, dtype=np.float64) - np.asarray(self.origin)) / self.voxel_size).astype(np.int64)
+        return np.floor((np.asarray(points, dtype=np.float64) - np.asarray(self.origin)) / self.voxel_size).astype(
+            np.int64
+        )
 
     def contains_index(self, index: Int[np.ndarray, "*batch 3"]) -> np.ndarray:
         index = np.asarray(index)

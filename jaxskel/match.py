@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -158,27 +159,39 @@ class MatchOptions:
         resolve_cost(self.cost)
         if self.gamma is not None and not (self.gamma > 0):
             raise InputError(f"gamma: expected a positive temperature or None, got {self.gamma!r}")
-        if (not isinstance(self.head_candidates, (int, np.integer)) or isinstance(self.head_candidates, bool)
-                or not 1 <= self.head_candidates <= self.max_end_nodes):
-            raise InputError(f"head_candidates: expected an integer from 1 to max_end_nodes={self.max_end_nodes}, "
-                             f"got {self.head_candidates!r}")
+        if (
+            not isinstance(self.head_candidates, (int, np.integer))
+            or isinstance(self.head_candidates, bool)
+            or not 1 <= self.head_candidates <= self.max_end_nodes
+        ):
+            raise InputError(
+                f"head_candidates: expected an integer from 1 to max_end_nodes={self.max_end_nodes}, "
+                f"got {self.head_candidates!r}"
+            )
         for name in ("reject_ratio", "reject_depth", "head_switch_ratio"):
             value = getattr(self, name)
             if value is not None and not (value > 0):
                 raise InputError(f"{name}: expected a positive number or None, got {value!r}")
-        if self.min_head_fill is not None and not (isinstance(self.min_head_fill, (int, float))
-                                                   and not isinstance(self.min_head_fill, bool)
-                                                   and 0 <= self.min_head_fill <= 1):
+        if self.min_head_fill is not None and not (
+            isinstance(self.min_head_fill, (int, float))
+            and not isinstance(self.min_head_fill, bool)
+            and 0 <= self.min_head_fill <= 1
+        ):
             raise InputError(f"min_head_fill: expected a share in [0, 1] or None, got {self.min_head_fill!r}")
         if self.arm_axis not in ARM_AXES:
             raise InputError(f"arm_axis: expected one of {ARM_AXES}, got {self.arm_axis!r}")
         if self.arm_anchor not in ARM_ANCHORS:
             raise InputError(f"arm_anchor: expected one of {ARM_ANCHORS}, got {self.arm_anchor!r}")
         bounds = self.scale_bounds
-        if (not isinstance(bounds, (tuple, list)) or len(bounds) != 2
-                or not all(isinstance(b, (int, float, np.floating)) and not isinstance(b, bool) for b in bounds)
-                or not (0 < bounds[0] <= bounds[1] < np.inf)):
-            raise InputError(f"scale_bounds: expected two positive numbers (low, high) with low <= high, got {bounds!r}")
+        if (
+            not isinstance(bounds, (tuple, list))
+            or len(bounds) != 2
+            or not all(isinstance(b, (int, float, np.floating)) and not isinstance(b, bool) for b in bounds)
+            or not (0 < bounds[0] <= bounds[1] < np.inf)
+        ):
+            raise InputError(
+                f"scale_bounds: expected two positive numbers (low, high) with low <= high, got {bounds!r}"
+            )
         object.__setattr__(self, "scale_bounds", (float(bounds[0]), float(bounds[1])))
 
 
@@ -186,8 +199,15 @@ class MatchOptions:
 #: every label including the head, raw lengths, no rejection, eq. 5 over all five end joints. Use it with
 #: ``template_descriptors(template, paths="bones")``. (Left/right, which the paper leaves to a
 #: post-processing step, stays on; so does ``interior_on_paths``.)
-PAPER_OPTIONS = MatchOptions(head_candidates=1, min_head_fill=None, head_is_root=False, reject_ratio=None,
-                             reject_depth=None, normalize_scale=False, interior_hands=True)
+PAPER_OPTIONS = MatchOptions(
+    head_candidates=1,
+    min_head_fill=None,
+    head_is_root=False,
+    reject_ratio=None,
+    reject_depth=None,
+    normalize_scale=False,
+    interior_hands=True,
+)
 
 
 #: Statuses of :class:`Labels`, most severe first.
@@ -217,19 +237,19 @@ class Labels:
     rule), for the fit's initial torso.
     """
 
-    nodes: Int[np.ndarray, "7"]
-    end_nodes: Int[np.ndarray, "n"]
-    spurious: Int[np.ndarray, "s"]
+    nodes: Int[np.ndarray, 7]
+    end_nodes: Int[np.ndarray, n]
+    spurious: Int[np.ndarray, s]
     cost_matrix: Float[np.ndarray, "n 5"]
-    match_costs: Float[np.ndarray, "5"]
+    match_costs: Float[np.ndarray, 5]
     status: str
     num_end_nodes: int
     swapped: tuple[bool, bool] = (False, False)
-    side_margins: Float[np.ndarray, "2"] = dataclasses.field(default_factory=lambda: np.zeros(2))
+    side_margins: Float[np.ndarray, 2] = dataclasses.field(default_factory=lambda: np.zeros(2))
     scale: float = 1.0
-    head_costs: Float[np.ndarray, "k"] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    head_costs: Float[np.ndarray, k] = dataclasses.field(default_factory=lambda: np.zeros(0))
     hypothesis: int = 0
-    left_axis: Float[np.ndarray, "3"] = dataclasses.field(default_factory=lambda: np.zeros(3))
+    left_axis: Float[np.ndarray, 3] = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def node(self, joint: str) -> int:
         """The graph node labelled ``joint`` (one of LABELLED_JOINTS), -1 when missing."""
@@ -252,10 +272,10 @@ class _Choice(NamedTuple):
     summed cost, and the C, null costs and scale its assignment used."""
 
     hypothesis: int
-    assign: Int[np.ndarray, "5"]
-    totals: Float[np.ndarray, "K"]
+    assign: Int[np.ndarray, 5]
+    totals: Float[np.ndarray, K]
     costs: Float[np.ndarray, "n 5"]
-    null_costs: Float[np.ndarray, "5"]
+    null_costs: Float[np.ndarray, 5]
     scale: float
 
 
@@ -325,8 +345,17 @@ def _hypotheses(graph, template, options) -> tuple[Geodesics, PaddedGraph, HeadH
     """Step 1, eqs. 1-4 for each head hypothesis on the device; the host's share in one fetch."""
     n_hyp = min(options.head_candidates, options.max_end_nodes)
     geodesics, device_graph, found = head_hypotheses(
-        graph, template, options.max_end_nodes, n_hyp, options.root_always_end, options.normalize_scale,
-        _device_bounds(options.scale_bounds), options.cost, float(options.cost_param), _gamma(options))
+        graph,
+        template,
+        options.max_end_nodes,
+        n_hyp,
+        options.root_always_end,
+        options.normalize_scale,
+        _device_bounds(options.scale_bounds),
+        options.cost,
+        float(options.cost_param),
+        _gamma(options),
+    )
     return geodesics, device_graph, _fetch(found)
 
 
@@ -341,23 +370,35 @@ def _choose_head(found: HeadHypotheses, options: MatchOptions, root_fill) -> _Ch
     count = int(found.count)
     costs = found.costs[:, :count].astype(np.float64)
     assigns, totals = assign_hypotheses(costs, count, options.head_is_root)
-    best = choose_head(totals, options.head_switch_ratio,
-                       root_may_be_head(root_fill, options.min_head_fill, count)) if assigns else 0
+    best = (
+        choose_head(totals, options.head_switch_ratio, root_may_be_head(root_fill, options.min_head_fill, count))
+        if assigns
+        else 0
+    )
     assign = assigns[best] if assigns else np.full(len(END_JOINTS), -1, dtype=np.int64)
     return _Choice(best, assign, totals, costs[best], found.null_costs.astype(np.float64), float(found.scales[best]))
 
 
-def _resize_and_assign(choice: _Choice, found: HeadHypotheses, template: TemplateDescriptors,
-                       options: MatchOptions) -> _Choice:
+def _resize_and_assign(
+    choice: _Choice, found: HeadHypotheses, template: TemplateDescriptors, options: MatchOptions
+) -> _Choice:
     """Step 3 (``normalize_scale``): C with the template resized to the chosen head's graph, assigned again."""
     count = int(found.count)
     if choice.hypothesis == 0:  # computed with the hypotheses
         costs, null = found.resized_costs[:count].astype(np.float64), found.resized_null_costs.astype(np.float64)
     else:
         order = found.orders[choice.hypothesis].astype(np.int64)
-        resized = _fetch(resized_costs(
-            found.end_matrix[np.ix_(order, order)].astype(np.float32), np.int32(count), template.rows,
-            np.float32(choice.scale), options.cost, float(options.cost_param), _gamma(options)))
+        resized = _fetch(
+            resized_costs(
+                found.end_matrix[np.ix_(order, order)].astype(np.float32),
+                np.int32(count),
+                template.rows,
+                np.float32(choice.scale),
+                options.cost,
+                float(options.cost_param),
+                _gamma(options),
+            )
+        )
         in_slots = np.empty(resized.costs.shape)
         in_slots[order] = resized.costs
         costs, null = in_slots[:count], resized.null_costs.astype(np.float64)
@@ -365,21 +406,45 @@ def _resize_and_assign(choice: _Choice, found: HeadHypotheses, template: Templat
     return choice._replace(assign=assign, costs=costs, null_costs=null)
 
 
-def _reject(choice: _Choice, found: HeadHypotheses, options: MatchOptions) -> Bool[np.ndarray, "5"]:
+def _reject(choice: _Choice, found: HeadHypotheses, options: MatchOptions) -> Bool[np.ndarray, 5]:
     """Step 4, the rejection rule (in place on ``choice.assign``); returns which joints lost their match."""
     count = int(found.count)
     head_slot = choice.assign[0] if choice.assign[0] >= 0 else 0
     from_head = found.end_matrix[head_slot, :count].astype(np.float64) if count else np.zeros(0)
-    return reject(choice.costs, choice.assign, choice.null_costs, options.reject_ratio, from_head,
-                  found.head_distances.astype(np.float64) * choice.scale, options.reject_depth, options.head_is_root)
+    return reject(
+        choice.costs,
+        choice.assign,
+        choice.null_costs,
+        options.reject_ratio,
+        from_head,
+        found.head_distances.astype(np.float64) * choice.scale,
+        options.reject_depth,
+        options.head_is_root,
+    )
 
 
-def _sides(device_graph: PaddedGraph, geodesics: Geodesics, template: TemplateDescriptors, choice: _Choice,
-           options: MatchOptions) -> SideLabels:
+def _sides(
+    device_graph: PaddedGraph,
+    geodesics: Geodesics,
+    template: TemplateDescriptors,
+    choice: _Choice,
+    options: MatchOptions,
+) -> SideLabels:
     """Step 5, left/right and the neck and pelvis nodes on the device; the result in one fetch."""
-    return _fetch(interior_and_sides(
-        device_graph, geodesics, template, choice.assign.astype(np.int32), options.left_right, options.arm_axis,
-        options.arm_anchor, options.interior_hands, options.interior_on_paths, np.float32(choice.scale)))
+    return _fetch(
+        interior_and_sides(
+            device_graph,
+            geodesics,
+            template,
+            choice.assign.astype(np.int32),
+            options.left_right,
+            options.arm_axis,
+            options.arm_anchor,
+            options.interior_hands,
+            options.interior_on_paths,
+            np.float32(choice.scale),
+        )
+    )
 
 
 def _status(count: int, num_end_nodes: int, rejected) -> str:
@@ -399,11 +464,19 @@ def _labels(found: HeadHypotheses, choice: _Choice, rejected, sides: SideLabels)
     used[final_assign[final_assign >= 0]] = True
     match_costs = np.array([choice.costs[r, j] if r >= 0 else np.nan for j, r in enumerate(final_assign)])
     return Labels(
-        nodes=sides.nodes.astype(np.int64), end_nodes=ends, spurious=ends[~used], cost_matrix=choice.costs,
-        match_costs=match_costs, status=_status(count, int(found.num_end_nodes), rejected),
-        num_end_nodes=int(found.num_end_nodes), swapped=(bool(sides.swaps[0]), bool(sides.swaps[1])),
-        side_margins=sides.margins.astype(np.float64), scale=choice.scale, head_costs=choice.totals,
-        hypothesis=int(choice.hypothesis), left_axis=sides.left_axis.astype(np.float64),
+        nodes=sides.nodes.astype(np.int64),
+        end_nodes=ends,
+        spurious=ends[~used],
+        cost_matrix=choice.costs,
+        match_costs=match_costs,
+        status=_status(count, int(found.num_end_nodes), rejected),
+        num_end_nodes=int(found.num_end_nodes),
+        swapped=(bool(sides.swaps[0]), bool(sides.swaps[1])),
+        side_margins=sides.margins.astype(np.float64),
+        scale=choice.scale,
+        head_costs=choice.totals,
+        hypothesis=int(choice.hypothesis),
+        left_axis=sides.left_axis.astype(np.float64),
     )
 
 
@@ -411,7 +484,12 @@ def _invalid_graph(found: HeadHypotheses) -> Labels:
     count = int(found.count)
     ends = found.end_nodes[:count].astype(np.int64)
     return Labels(
-        nodes=np.full(len(LABELLED_JOINTS), -1, dtype=np.int64), end_nodes=ends, spurious=ends,
-        cost_matrix=found.costs[0, :count].astype(np.float64), match_costs=np.full(len(END_JOINTS), np.nan),
-        status="invalid_graph", num_end_nodes=int(found.num_end_nodes), head_costs=np.full(found.costs.shape[0], np.nan),
+        nodes=np.full(len(LABELLED_JOINTS), -1, dtype=np.int64),
+        end_nodes=ends,
+        spurious=ends,
+        cost_matrix=found.costs[0, :count].astype(np.float64),
+        match_costs=np.full(len(END_JOINTS), np.nan),
+        status="invalid_graph",
+        num_end_nodes=int(found.num_end_nodes),
+        head_costs=np.full(found.costs.shape[0], np.nan),
     )

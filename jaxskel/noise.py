@@ -20,8 +20,9 @@ def frame_rng(seed: int, key) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(repr(key).encode())])
 
 
-def corrupt_silhouettes(silhouettes: Bool[np.ndarray, "C H W"], noise, rig=None, positions=None, names=None,
-                        key=()) -> Bool[np.ndarray, "C H W"]:
+def corrupt_silhouettes(
+    silhouettes: Bool[np.ndarray, "C H W"], noise, rig=None, positions=None, names=None, key=()
+) -> Bool[np.ndarray, "C H W"]:
     """Apply the corruptions of a :class:`~jaxskel.config.NoiseConfig`; returns the input when all are off.
 
     - ``boundary_jitter_px`` r > 0: each camera's silhouette is eroded or dilated (chosen at random)
@@ -31,7 +32,7 @@ def corrupt_silhouettes(silhouettes: Bool[np.ndarray, "C H W"], noise, rig=None,
     - ``missing_limb``: the named limb's body parts (e.g. ``HandL``: the left forearm and hand) are
       removed from camera ``missing_limb_camera``'s silhouette (re-rendered without them).
     """
-    if (noise.boundary_jitter_px <= 0 and noise.hole_rate <= 0 and noise.missing_limb is None):
+    if noise.boundary_jitter_px <= 0 and noise.hole_rate <= 0 and noise.missing_limb is None:
         return silhouettes
     rng = frame_rng(noise.seed, key)
     out = np.array(silhouettes, dtype=bool, copy=True)
@@ -61,9 +62,12 @@ def corrupt_silhouettes(silhouettes: Bool[np.ndarray, "C H W"], noise, rig=None,
 
 # Body parts (jaxskel.body.PART_NAMES) that make up each limb for ``missing_limb``.
 LIMB_PARTS = {
-    "HandL": ("forearm_l", "hand_l"), "HandR": ("forearm_r", "hand_r"),
-    "FootL": ("shin_l", "foot_l"), "FootR": ("shin_r", "foot_r"),
-    "ArmL": ("upperarm_l", "forearm_l", "hand_l"), "ArmR": ("upperarm_r", "forearm_r", "hand_r"),
+    "HandL": ("forearm_l", "hand_l"),
+    "HandR": ("forearm_r", "hand_r"),
+    "FootL": ("shin_l", "foot_l"),
+    "FootR": ("shin_r", "foot_r"),
+    "ArmL": ("upperarm_l", "forearm_l", "hand_l"),
+    "ArmR": ("upperarm_r", "forearm_r", "hand_r"),
 }
 
 
@@ -73,8 +77,10 @@ def _without_limb(silhouettes, noise, rig, positions, names):
     if noise.missing_limb not in LIMB_PARTS:
         raise ConfigError(f"expected one of {sorted(LIMB_PARTS)}, got {noise.missing_limb!r}", key="noise.missing_limb")
     if not 0 <= noise.missing_limb_camera < silhouettes.shape[0]:
-        raise ConfigError(f"expected a camera index below {silhouettes.shape[0]}, got {noise.missing_limb_camera}",
-                          key="noise.missing_limb_camera")
+        raise ConfigError(
+            f"expected a camera index below {silhouettes.shape[0]}, got {noise.missing_limb_camera}",
+            key="noise.missing_limb_camera",
+        )
     drop = set(LIMB_PARTS[noise.missing_limb])
     unknown = drop - set(body.PART_NAMES)
     if unknown:
@@ -88,5 +94,5 @@ def _without_limb(silhouettes, noise, rig, positions, names):
 
 def _disc(radius: int) -> np.ndarray:
     r = int(radius)
-    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
     return x * x + y * y <= r * r

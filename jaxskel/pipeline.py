@@ -187,8 +187,10 @@ class PipelineOptions:
         except InputError as error:
             raise InputError(f"PipelineOptions.fallback_grid_shape: {error}") from None
         if any(f < g for f, g in zip(fallback, grid.shape)) or fallback == grid.shape:
-            raise InputError(f"PipelineOptions.fallback_grid_shape: expected a grid larger than grid_shape {grid.shape} "
-                             f"(at least as many voxels along each axis), or None, got {self.fallback_grid_shape!r}")
+            raise InputError(
+                f"PipelineOptions.fallback_grid_shape: expected a grid larger than grid_shape {grid.shape} "
+                f"(at least as many voxels along each axis), or None, got {self.fallback_grid_shape!r}"
+            )
         object.__setattr__(self, "fallback_grid_shape", fallback)
 
     @classmethod
@@ -317,7 +319,9 @@ class PoseEstimator:
             shape = self.options.fallback_grid_shape
             if shape is None:
                 raise InputError("PoseEstimator.fallback_carver: options.fallback_grid_shape is None (the rule is off)")
-            self._fallback_carver = carve.make_carver(self.rig, shape, self.options.voxel_size, **self.options.carve.keywords())
+            self._fallback_carver = carve.make_carver(
+                self.rig, shape, self.options.voxel_size, **self.options.carve.keywords()
+            )
         return self._fallback_carver
 
     def __call__(self, silhouettes) -> PoseEstimate:
@@ -332,7 +336,9 @@ class PoseEstimator:
     def estimate_batch(self, silhouettes) -> list[PoseEstimate]:
         """Estimate frames ``(F, C, H, W)``: carving batched (vmap), the rest per frame."""
         start = time.perf_counter()
-        carved = [self._carve(silhouettes[f], result) for f, result in enumerate(carve.carve_batch(silhouettes, self.carver))]
+        carved = [
+            self._carve(silhouettes[f], result) for f, result in enumerate(carve.carve_batch(silhouettes, self.carver))
+        ]
         per_frame_s = (time.perf_counter() - start) / max(1, len(carved))
         results = []
         for frame in carved:
@@ -362,7 +368,9 @@ class PoseEstimator:
         graph = prune_graph(scooped.graph, **dataclasses.asdict(opts.prune))
         if graph.n_nodes > opts.max_nodes:
             return GraphEstimate(carved, scooped, graph, None, "too_many_nodes" if status == "ok" else status)
-        return GraphEstimate(carved, scooped, graph, graph.to_padded(padded_size(graph.n_nodes, opts.max_nodes)), status)
+        return GraphEstimate(
+            carved, scooped, graph, graph.to_padded(padded_size(graph.n_nodes, opts.max_nodes)), status
+        )
 
     def _match(self, staged: GraphEstimate) -> tuple[match.Labels, SkeletalGraph, PaddedGraph]:
         """Labelling (§3.2-3.3), then the head moved to its crown where it was labelled away from the root."""
@@ -374,27 +382,47 @@ class PoseEstimator:
             return labels, graph, padded
         return labels, graph, graph.to_padded(padded.positions.shape[0])
 
-    def _fit(self, staged: GraphEstimate, graph: SkeletalGraph, padded: PaddedGraph,
-             labels: match.Labels) -> tuple[np.ndarray, int]:
+    def _fit(
+        self, staged: GraphEstimate, graph: SkeletalGraph, padded: PaddedGraph, labels: match.Labels
+    ) -> tuple[np.ndarray, int]:
         """The skeleton fit (§3.3), its shoulders along the chest's axis, then bent elbows from pruned stubs."""
         opts = self.options
         labelled, mask = _labelled(padded, labels)
         shoulder_axis = rules.labels_chest_axis(graph, labels, staged.carved.grid, opts.chest)
-        _, result = fit.fit_from_labels(padded, self.template, labelled, mask, opts.fit,
-                                        left_axis=labels.left_axis.astype(np.float32), shoulder_axis=shoulder_axis,
-                                        init_params=opts.fit_init)
+        _, result = fit.fit_from_labels(
+            padded,
+            self.template,
+            labelled,
+            mask,
+            opts.fit,
+            left_axis=labels.left_axis.astype(np.float32),
+            shoulder_axis=shoulder_axis,
+            init_params=opts.fit_init,
+        )
         joints, code = jax.device_get((result.joints, result.result))
         joints = np.asarray(joints, dtype=np.float64)
         if opts.elbows.tolerance > 0 and staged.graph is not None:  # off: no need to look for the removed end nodes
-            joints = rules.elbows_from_stubs(joints, self.template, rules.pruned_ends(staged.scooped.graph, staged.graph),
-                                             opts.elbows)
+            joints = rules.elbows_from_stubs(
+                joints, self.template, rules.pruned_ends(staged.scooped.graph, staged.graph), opts.elbows
+            )
         return joints, int(code)
 
     def _from_carved(self, carved: carve.CarveResult, clock: _Clock) -> PoseEstimate:
         """The stages after carving, in order; each frame stops at the first that leaves nothing to go on."""
+
         def done(status, joints=None, labels=None, graph=None, scoop_status="", fit_result=None):
-            return PoseEstimate(joints, status, labels, graph, carved.grid, carved.occupancy, CARVE_STATUS[carved.status],
-                                scoop_status, fit_result, clock.total())
+            return PoseEstimate(
+                joints,
+                status,
+                labels,
+                graph,
+                carved.grid,
+                carved.occupancy,
+                CARVE_STATUS[carved.status],
+                scoop_status,
+                fit_result,
+                clock.total(),
+            )
 
         if CARVE_STATUS[carved.status] == "empty":
             return done("empty")
@@ -406,7 +434,9 @@ class PoseEstimator:
         labels, graph, padded = self._match(staged)
         clock.lap("match")
         if labels.status == "invalid_graph" or not (labels.nodes >= 0).any():
-            return done(labels.status if status == "ok" else status, labels=labels, graph=graph, scoop_status=scoop_status)
+            return done(
+                labels.status if status == "ok" else status, labels=labels, graph=graph, scoop_status=scoop_status
+            )
         status = labels.status if status == "ok" else status
         joints, code = self._fit(staged, graph, padded, labels)
         clock.lap("fit")
@@ -414,15 +444,26 @@ class PoseEstimator:
         return done(status, joints=joints, labels=labels, graph=graph, scoop_status=scoop_status, fit_result=code)
 
 
-def fit_inputs(padded: PaddedGraph, labels: match.Labels, template: Template, shoulder_axis=None,
-               init_params: fit_init.InitParams = fit_init.InitParams()):
+def fit_inputs(
+    padded: PaddedGraph,
+    labels: match.Labels,
+    template: Template,
+    shoulder_axis=None,
+    init_params: fit_init.InitParams = fit_init.InitParams(),
+):
     """What the fit of one frame starts from: the labelled positions (7, 3) (zero where a label is
     missing), the label mask (7,) and the initial joints (15, 3) from the labels (and
     ``shoulder_axis``, :func:`jaxskel.rules.labels_chest_axis`, when given)."""
     labelled, mask = _labelled(padded, labels)
-    init = fit_init.init_joints_from_labels(labelled, template, graph=padded, label_mask=mask,
-                                       left_axis=labels.left_axis.astype(np.float32), shoulder_axis=shoulder_axis,
-                                       init_params=init_params)
+    init = fit_init.init_joints_from_labels(
+        labelled,
+        template,
+        graph=padded,
+        label_mask=mask,
+        left_axis=labels.left_axis.astype(np.float32),
+        shoulder_axis=shoulder_axis,
+        init_params=init_params,
+    )
     return labelled, mask, init
 
 
@@ -447,21 +488,24 @@ class _LastEstimator:
         return last
 
 
-def estimate_pose(silhouettes, rig: Rig, template: Template, options: PipelineOptions = PipelineOptions()) -> PoseEstimate:
+def estimate_pose(
+    silhouettes, rig: Rig, template: Template, options: PipelineOptions = PipelineOptions()
+) -> PoseEstimate:
     """One frame, one call: builds the estimator for this rig, template and options, and keeps it
     for the next call with the same objects. For many frames, or several rigs in turn, build a
     :class:`PoseEstimator` and call it."""
     return _LastEstimator.get(rig, template, options)(silhouettes)
 
 
-def estimate_sequence(silhouettes_frames, rig: Rig, template: Template, options: PipelineOptions = PipelineOptions(),
-                      batch_size: int = 8) -> list[PoseEstimate]:
+def estimate_sequence(
+    silhouettes_frames, rig: Rig, template: Template, options: PipelineOptions = PipelineOptions(), batch_size: int = 8
+) -> list[PoseEstimate]:
     """Frames ``(F, C, H, W)`` (or an iterable of ``(C, H, W)``) with one compiled estimator."""
     estimator = PoseEstimator(rig, template, options)
     frames = list(silhouettes_frames)
     out = []
     for i in range(0, len(frames), batch_size):
-        out += estimator.estimate_batch(np.stack(frames[i:i + batch_size]))
+        out += estimator.estimate_batch(np.stack(frames[i : i + batch_size]))
     return out
 
 

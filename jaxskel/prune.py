@@ -140,7 +140,7 @@ class _PruneTree:
     n_ends: int
 
     @classmethod
-    def of(cls, graph: SkeletalGraph) -> "_PruneTree":
+    def of(cls, graph: SkeletalGraph) -> _PruneTree:
         n = graph.n_nodes
         step = np.zeros(n)
         step[1:] = np.linalg.norm(graph.positions[1:] - graph.positions[graph.parent[1:]], axis=1)
@@ -175,8 +175,9 @@ def _rise_on_upper_body(graph: SkeletalGraph, rise_weight: float, upper_body: fl
     return height, ((z > upper_from) * float(rise_weight)).tolist()
 
 
-def _cut_loop_discounts(graph: SkeletalGraph, tree: _PruneTree, cut_weight: float, cut_gap: float,
-                        min_end_nodes: int) -> dict[int, float]:
+def _cut_loop_discounts(
+    graph: SkeletalGraph, tree: _PruneTree, cut_weight: float, cut_gap: float, min_end_nodes: int
+) -> dict[int, float]:
     """Addition to the paper: ``cut_weight`` metres come off the rank of an end node at a cut loop,
     one whose voxels touch those of a node more than ``cut_gap`` metres away along the graph
     (:func:`cut_gaps`). Returns the discount of each end node; ``cut_weight=0`` turns it off (all
@@ -192,8 +193,15 @@ def _cut_loop_discounts(graph: SkeletalGraph, tree: _PruneTree, cut_weight: floa
     return discount
 
 
-def _remove_short_branches(graph: SkeletalGraph, tree: _PruneTree, threshold: list[float], height: list[float],
-                           rise: list[float], discount: dict[int, float], min_end_nodes: int) -> SkeletalGraph:
+def _remove_short_branches(
+    graph: SkeletalGraph,
+    tree: _PruneTree,
+    threshold: list[float],
+    height: list[float],
+    rise: list[float],
+    discount: dict[int, float],
+    min_end_nodes: int,
+) -> SkeletalGraph:
     """Remove the short branch of lowest rank, one at a time, until none is short or
     ``min_end_nodes`` end nodes are left; the graph without them. The rank of the branch from end
     ``e`` to junction ``j``: ``length + rise[j] * (height[e] - height[j]) - discount[e]`` (with the
@@ -285,7 +293,7 @@ def _without(graph: SkeletalGraph, alive: np.ndarray, owner: np.ndarray) -> Skel
 
 
 # ---------------------------------------------------------------------------------------- cut loops
-def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, "E"]:
+def cut_gaps(graph: SkeletalGraph, ends) -> Float[np.ndarray, E]:
     """For each node of ``ends``: the longest path along the graph (metres) from it to a node whose
     voxels touch its own (26-neighbours). Scooping cuts each loop of the hull (a hand on the hip, a
     forearm against the face) where its two fronts meet, and the nodes on the two sides of the cut
@@ -366,7 +374,7 @@ def voxel_contacts(graph: SkeletalGraph, nodes) -> Int[np.ndarray, "K 2"]:
     return node_pairs(mine[touching], other[touching], n)
 
 
-def node_pairs(a: Int[np.ndarray, "P"], b: Int[np.ndarray, "P"], n: int) -> Int[np.ndarray, "K 2"]:
+def node_pairs(a: Int[np.ndarray, P], b: Int[np.ndarray, P], n: int) -> Int[np.ndarray, "K 2"]:
     """The distinct pairs ``(a[i], b[i])`` with ``a[i] != b[i]`` (nodes below ``n``), sorted."""
     differ = a != b
     keys = a[differ] * n + b[differ]

@@ -88,7 +88,9 @@ def convex_parts(parts: Sequence, names: Sequence[str] | None = None) -> ConvexP
         try:
             polytopes.append(polytope(points))
         except QhullError as error:
-            raise InputError(f"parts[{j}] ('{names[j]}'): expected a solid (points not all in one plane), got a degenerate hull") from error
+            raise InputError(
+                f"parts[{j}] ('{names[j]}'): expected a solid (points not all in one plane), got a degenerate hull"
+            ) from error
     n_vertices = np.cumsum([0] + [len(p.vertices) for p in polytopes])
     n_faces = np.cumsum([0] + [len(p.faces) for p in polytopes])
     return ConvexParts(
@@ -147,8 +149,10 @@ def _check_in_front(rig: Rig, parts: ConvexParts) -> None:
         for c in np.nonzero(bad.any(axis=0))[0]:
             listed = ", ".join(f"'{parts.names[j]}'" for j in np.unique(parts.vertex_part[bad[:, c]]))
             problems.append(f"camera '{rig.names[c]}' (parts {listed}; minimum depth {depth[:, c].min():.3g} m)")
-        raise InputError(f"{'; '.join(problems)}: expected every body part entirely in front of the camera, "
-                         "got part of it behind the camera (or the camera inside it)")
+        raise InputError(
+            f"{'; '.join(problems)}: expected every body part entirely in front of the camera, "
+            "got part of it behind the camera (or the camera inside it)"
+        )
 
 
 def _render_pinhole(cameras: list[Camera], parts: ConvexParts, H: int, W: int) -> np.ndarray:
@@ -230,8 +234,10 @@ def _grid_ranges(camera: Camera):
         grid = normalised_pixel_grid(camera)
         with np.errstate(invalid="ignore"):
             ranges = (
-                np.nan_to_num(np.nanmin(grid[..., 1], axis=1), nan=np.inf), np.nan_to_num(np.nanmax(grid[..., 1], axis=1), nan=-np.inf),
-                np.nan_to_num(np.nanmin(grid[..., 0], axis=0), nan=np.inf), np.nan_to_num(np.nanmax(grid[..., 0], axis=0), nan=-np.inf),
+                np.nan_to_num(np.nanmin(grid[..., 1], axis=1), nan=np.inf),
+                np.nan_to_num(np.nanmax(grid[..., 1], axis=1), nan=-np.inf),
+                np.nan_to_num(np.nanmin(grid[..., 0], axis=0), nan=np.inf),
+                np.nan_to_num(np.nanmax(grid[..., 0], axis=0), nan=-np.inf),
             )
         _RANGES[camera] = ranges
     return ranges

@@ -45,8 +45,9 @@ from jaxskel.skeleton import JOINT_INDEX, Template
 FALLBACK_GRID_SHAPE = (128, 128, 144)
 
 
-def recarve_if_cut(silhouettes, carved: carve.CarveResult,
-                   fallback: Callable[[], carve.Carver] | None) -> carve.CarveResult:
+def recarve_if_cut(
+    silhouettes, carved: carve.CarveResult, fallback: Callable[[], carve.Carver] | None
+) -> carve.CarveResult:
     """``carved`` itself, or the frame carved again by ``fallback()`` (the larger grid's carver)
     when the first grid cut its hull (status ``cut``); ``fallback=None``: the rule is off.
 
@@ -114,7 +115,9 @@ class ChestParams:
             raise InputError(f"ChestParams.enabled: expected true or false, got {self.enabled!r}")
         slab = tuple(self.slab)
         if len(slab) != 2 or not all(_finite_at_least(v, 0.0) for v in slab) or not slab[0] < slab[1]:
-            raise InputError(f"ChestParams.slab: expected two distances in metres, 0 <= top < bottom, got {self.slab!r}")
+            raise InputError(
+                f"ChestParams.slab: expected two distances in metres, 0 <= top < bottom, got {self.slab!r}"
+            )
         if not _finite_at_least(self.radius, 0.0, strict=True):
             raise InputError(f"ChestParams.radius: expected a positive number of metres, got {self.radius!r}")
         if isinstance(self.min_voxels, bool) or not isinstance(self.min_voxels, int) or self.min_voxels < 3:
@@ -126,8 +129,9 @@ class ChestParams:
         object.__setattr__(self, "min_elongation", float(self.min_elongation))
 
 
-def chest_axis(voxels: Float[np.ndarray, "V 3"], neck: Float[np.ndarray, "3"],
-               params: ChestParams = ChestParams()) -> Float[np.ndarray, "3"]:
+def chest_axis(
+    voxels: Float[np.ndarray, "V 3"], neck: Float[np.ndarray, 3], params: ChestParams = ChestParams()
+) -> Float[np.ndarray, 3]:
     """The chest's left-right axis (3,), either sign, z up: the long axis in the ground plane of
     the hull's points ``voxels`` (world metres, e.g. voxel centres) that lie ``params.slab`` metres
     below ``neck`` and within ``params.radius`` of it horizontally; zeros where there are fewer than
@@ -158,8 +162,9 @@ def chest_axis(voxels: Float[np.ndarray, "V 3"], neck: Float[np.ndarray, "3"],
     return np.array([np.cos(angle), np.sin(angle), 0.0])
 
 
-def labels_chest_axis(graph: SkeletalGraph, labels, grid: GridSpec,
-                      params: ChestParams = ChestParams()) -> Float[np.ndarray, "3"]:
+def labels_chest_axis(
+    graph: SkeletalGraph, labels, grid: GridSpec, params: ChestParams = ChestParams()
+) -> Float[np.ndarray, 3]:
     """:func:`chest_axis` of the graph's voxels below its labelled neck node (float32, the fit's
     ``shoulder_axis``); zeros (no axis) when ``params.enabled`` is False, without a neck label or
     without voxels (e.g. ``SkeletalGraph.from_padded``)."""
@@ -252,8 +257,12 @@ def _stub_elbow(joints, stubs, upper: float, fore: float, side: str, other: str,
     return None
 
 
-def elbows_from_stubs(joints: Float[np.ndarray, "J 3"], template: Template, stubs: Float[np.ndarray, "K 3"],
-                      params: ElbowParams = ElbowParams()) -> Float[np.ndarray, "J 3"]:
+def elbows_from_stubs(
+    joints: Float[np.ndarray, "J 3"],
+    template: Template,
+    stubs: Float[np.ndarray, "K 3"],
+    params: ElbowParams = ElbowParams(),
+) -> Float[np.ndarray, "J 3"]:
     """The fitted ``joints`` with each arm's elbow turned about the shoulder-hand axis to the stub
     that pruning removed at it, where there is one (``stubs``: :func:`pruned_ends`).
 

@@ -141,13 +141,27 @@ class ScoopParams:
         if not (isinstance(self.step_factor, (int, float)) and np.isfinite(self.step_factor) and self.step_factor > 0):
             raise InputError(f"ScoopParams.step_factor: expected a positive finite number, got {self.step_factor!r}")
         if int(self.min_component_voxels) != self.min_component_voxels or self.min_component_voxels < 1:
-            raise InputError(f"ScoopParams.min_component_voxels: expected an integer >= 1, got {self.min_component_voxels!r}")
-        if not (isinstance(self.crown_radius, (int, float)) and not isinstance(self.crown_radius, bool)
-                and np.isfinite(self.crown_radius) and self.crown_radius >= 0):
-            raise InputError(f"ScoopParams.crown_radius: expected a finite number of metres >= 0, got {self.crown_radius!r}")
-        if not (isinstance(self.head_probe_radius, (int, float)) and not isinstance(self.head_probe_radius, bool)
-                and np.isfinite(self.head_probe_radius) and self.head_probe_radius > 0):
-            raise InputError(f"ScoopParams.head_probe_radius: expected a positive finite number of metres, got {self.head_probe_radius!r}")
+            raise InputError(
+                f"ScoopParams.min_component_voxels: expected an integer >= 1, got {self.min_component_voxels!r}"
+            )
+        if not (
+            isinstance(self.crown_radius, (int, float))
+            and not isinstance(self.crown_radius, bool)
+            and np.isfinite(self.crown_radius)
+            and self.crown_radius >= 0
+        ):
+            raise InputError(
+                f"ScoopParams.crown_radius: expected a finite number of metres >= 0, got {self.crown_radius!r}"
+            )
+        if not (
+            isinstance(self.head_probe_radius, (int, float))
+            and not isinstance(self.head_probe_radius, bool)
+            and np.isfinite(self.head_probe_radius)
+            and self.head_probe_radius > 0
+        ):
+            raise InputError(
+                f"ScoopParams.head_probe_radius: expected a positive finite number of metres, got {self.head_probe_radius!r}"
+            )
         object.__setattr__(self, "block", int(self.block))
         object.__setattr__(self, "crown_radius", float(self.crown_radius))
         object.__setattr__(self, "head_probe_radius", float(self.head_probe_radius))
@@ -197,12 +211,12 @@ def _check_occupancy(occupancy, grid) -> np.ndarray:
         raise InputError(f"scoop_skeleton: grid must be a GridSpec, got {type(grid).__name__}")
     occ = np.asarray(occupancy)
     if occ.dtype != np.bool_:
-        raise InputError(f"scoop_skeleton: occupancy must be a bool array (True = occupied), got {describe_array(occupancy)}")
+        raise InputError(
+            f"scoop_skeleton: occupancy must be a bool array (True = occupied), got {describe_array(occupancy)}"
+        )
     if occ.shape != grid.shape:
         raise InputError(f"scoop_skeleton: occupancy shape {occ.shape} does not match grid.shape {grid.shape}")
     return occ
-
-
 
 
 def scoop_skeleton(
@@ -242,8 +256,13 @@ def scoop_skeleton(
     comp = _layer_components(nb, depth, blk.count)
     count, sums, extent = _component_shapes(comp.of_block, blk, comp.n)
     comp_parent = _component_parents(comp.of_block, pred, seed_block, comp.n)
-    cluster_of, cl_parent = _walk(comp_parent.tolist(), comp.depth.tolist(), count.tolist(),
-                                  (params.step_factor * extent / blk.b).tolist(), params.min_component_voxels)
+    cluster_of, cl_parent = _walk(
+        comp_parent.tolist(),
+        comp.depth.tolist(),
+        count.tolist(),
+        (params.step_factor * extent / blk.b).tolist(),
+        params.min_component_voxels,
+    )
     nodes = _place_nodes(cluster_of, cl_parent, comp.of_block, count, sums, extent, seed)
     nodes = _tips(nodes, comp.of_block, blk)
     nodes = _root_at_crown(nodes, blk, xyz, params.crown_radius / grid.voxel_size)
@@ -253,11 +272,23 @@ def scoop_skeleton(
 
     vs = grid.voxel_size
     positions = np.asarray(grid.origin) + (nodes.pos + 0.5) * vs
-    graph = SkeletalGraph(positions, nodes.parent, np.sqrt(np.maximum(r2, 0.0)) * vs, np.stack(columns, axis=1),
-                          node_of_voxel, end_contacts)
-    return ScoopResult(graph, seed, int(xyz[0].size), n_scooped, comp.discarded,
-                       STATUS_DISCONNECTED if comp.discarded else STATUS_OK,
-                       _fill_near(columns, nodes.pos[0], params.head_probe_radius / vs))
+    graph = SkeletalGraph(
+        positions,
+        nodes.parent,
+        np.sqrt(np.maximum(r2, 0.0)) * vs,
+        np.stack(columns, axis=1),
+        node_of_voxel,
+        end_contacts,
+    )
+    return ScoopResult(
+        graph,
+        seed,
+        int(xyz[0].size),
+        n_scooped,
+        comp.discarded,
+        STATUS_DISCONNECTED if comp.discarded else STATUS_OK,
+        _fill_near(columns, nodes.pos[0], params.head_probe_radius / vs),
+    )
 
 
 # ----------------------------------------------------------------------------- 1. voxels and blocks
@@ -320,20 +351,27 @@ def _voxel_blocks(xyz, shape, grid: GridSpec, b: int) -> _Blocks:
 def _mask_tables(b: int):
     """For each occupancy mask of a block of b**3 voxels (bit (i*b + j)*b + k for offset (i, j, k)):
     the number of voxels and the sums of their x, y and z offsets."""
-    n = b ** 3
-    bits = (np.arange(2 ** n)[:, None] >> np.arange(n)[None, :]) & 1
+    n = b**3
+    bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
     sub = np.arange(n)
-    return (bits.sum(1).astype(np.float64), (bits @ (sub // (b * b))).astype(np.float64),
-            (bits @ ((sub // b) % b)).astype(np.float64), (bits @ (sub % b)).astype(np.float64))
+    return (
+        bits.sum(1).astype(np.float64),
+        (bits @ (sub // (b * b))).astype(np.float64),
+        (bits @ ((sub // b) % b)).astype(np.float64),
+        (bits @ (sub % b)).astype(np.float64),
+    )
 
 
 _MASK_TABLES = {b: _mask_tables(b) for b in (1, 2)}
 # Offsets (3, b**3) of the voxels of a block, by bit.
-_SUB_OFFSETS = {b: np.stack([np.arange(b**3) // (b * b), (np.arange(b**3) // b) % b, np.arange(b**3) % b]).astype(np.float64)
-                for b in (1, 2)}
+_SUB_OFFSETS = {
+    b: np.stack([np.arange(b**3) // (b * b), (np.arange(b**3) // b) % b, np.arange(b**3) % b]).astype(np.float64)
+    for b in (1, 2)
+}
 # (b**3, n_masks): 0 where a mask has the bit, -inf where not.
-_SUB_PENALTY = {b: np.where(((np.arange(2 ** (b**3))[None, :] >> np.arange(b**3)[:, None]) & 1) > 0, 0.0, -np.inf)
-                for b in (1, 2)}
+_SUB_PENALTY = {
+    b: np.where(((np.arange(2 ** (b**3))[None, :] >> np.arange(b**3)[:, None]) & 1) > 0, 0.0, -np.inf) for b in (1, 2)
+}
 
 
 def _block_phase(grid: GridSpec, b: int) -> tuple[int, int, int]:
@@ -396,7 +434,7 @@ def _facing_masks(b: int) -> np.ndarray:
     facing o. Two neighbouring blocks at offset o touch (a voxel of one is a 26-neighbour of a voxel
     of the other) exactly when both have a voxel on their facing sides: for b <= 2 any two voxels on
     facing sides are within one voxel of each other along every axis."""
-    n = b ** 3
+    n = b**3
     sub = np.stack([np.arange(n) // (b * b), (np.arange(n) // b) % b, np.arange(n) % b], axis=1)
     out = np.zeros(26, np.uint8)
     for c, o in enumerate(NEIGHBOURS_26):
@@ -784,7 +822,7 @@ def _fill_near(columns, centre, radius) -> float:
     return float(np.count_nonzero(d2 <= radius * radius) / (4.0 / 3.0 * np.pi * radius**3))
 
 
-def head_crown(graph: SkeletalGraph, node: int, grid: GridSpec, reach: float = 0.16) -> Float[np.ndarray, "3"]:
+def head_crown(graph: SkeletalGraph, node: int, grid: GridSpec, reach: float = 0.16) -> Float[np.ndarray, 3]:
     """The crown (world metres) of a head whose end node ``node`` is not the root: the apex of the
     cap of the hull's voxels within one voxel of the farthest from the anchor, among those within
     ``reach`` metres of the node, where the anchor is the point ``reach`` along the graph from the

@@ -73,8 +73,9 @@ def _rooted_at(geo: Geodesics, mask, head_slot) -> _RootedAt:
     return _RootedAt(geo.ancestors, geo.ancestors[jnp.maximum(head, 0)], geo.depth, depth)
 
 
-def _interior_nodes(geo: Geodesics, mask, assign, interior, tree: _RootedAt, hands: bool = True,
-                    on_paths_only: bool = True):
+def _interior_nodes(
+    geo: Geodesics, mask, assign, interior, tree: _RootedAt, hands: bool = True, on_paths_only: bool = True
+):
     """Eq. 6: the nodes whose descriptor F_G(v) (eq. 5) is nearest F_G'(Neck), F_G'(Pelvis).
 
     Joints without a node are left out of the descriptor (both sides of the difference); so are the
@@ -89,7 +90,9 @@ def _interior_nodes(geo: Geodesics, mask, assign, interior, tree: _RootedAt, han
     columns = jnp.maximum(assign, 0)
     if not hands:
         feet = present[_FOOT_L] | present[_FOOT_R]
-        present = present & ~(feet & (jnp.arange(present.shape[0]) >= _HAND_L) & (jnp.arange(present.shape[0]) <= _HAND_R))
+        present = present & ~(
+            feet & (jnp.arange(present.shape[0]) >= _HAND_L) & (jnp.arange(present.shape[0]) <= _HAND_R)
+        )
     descriptor = geo.node_to_end[:, columns]  # (M, 5)
     weight = present.astype(jnp.float32)
     diff = descriptor[:, None, :] - interior[None, :, :]  # (M, 2, 5)
@@ -127,7 +130,6 @@ def _swap(assign, first, second, do):
     return assign.at[first].set(jnp.where(do, b, a)).at[second].set(jnp.where(do, a, b))
 
 
-
 class SideLabels(NamedTuple):
     """What :func:`interior_and_sides` decides (a pytree of device arrays).
 
@@ -138,11 +140,11 @@ class SideLabels(NamedTuple):
     vector; zeros without feet or without the rule).
     """
 
-    nodes: Int[Array, "7"]
-    assign: Int[Array, "5"]
-    swaps: Bool[Array, "2"]
-    margins: Float[Array, "2"]
-    left_axis: Float[Array, "3"]
+    nodes: Int[Array, 7]
+    assign: Int[Array, 5]
+    swaps: Bool[Array, 2]
+    margins: Float[Array, 2]
+    left_axis: Float[Array, 3]
 
 
 def _legs_left(positions, tree: _RootedAt, template: TemplateDescriptors, present, node):
@@ -167,8 +169,17 @@ def _legs_left(positions, tree: _RootedAt, template: TemplateDescriptors, presen
     return left, feet_paths, both_feet
 
 
-def _limb_anchors(positions, tree: _RootedAt, template: TemplateDescriptors, present, node, feet_paths, both_feet,
-                  pelvis, arm_anchor: str):
+def _limb_anchors(
+    positions,
+    tree: _RootedAt,
+    template: TemplateDescriptors,
+    present,
+    node,
+    feet_paths,
+    both_feet,
+    pelvis,
+    arm_anchor: str,
+):
     """Steps 2-3's representatives: for each limb (HandL, HandR, FootL, FootR) the node near its
     shoulder or hip, and the node where its path meets its reference path (for a limb alone)."""
     # ``offsets`` down its own branch from where its path meets a reference path. Legs: the
@@ -191,21 +202,30 @@ def _limb_anchors(positions, tree: _RootedAt, template: TemplateDescriptors, pre
     return positions[marks], positions[tops]  # (4, 3) each
 
 
-def _left_right(positions, geo: Geodesics, tree: _RootedAt, template: TemplateDescriptors, assign, pelvis,
-                arm_axis: str, arm_anchor: str):
+def _left_right(
+    positions,
+    geo: Geodesics,
+    tree: _RootedAt,
+    template: TemplateDescriptors,
+    assign,
+    pelvis,
+    arm_axis: str,
+    arm_anchor: str,
+):
     """The left/right rule of :func:`interior_and_sides`: ``(assign, swaps, margins, left)``."""
     present = assign >= 0
     node = jnp.where(present, geo.end_nodes[jnp.maximum(assign, 0)], 0)
     left, feet_paths, both_feet = _legs_left(positions, tree, template, present, node)
-    points, midline = _limb_anchors(positions, tree, template, present, node, feet_paths, both_feet, pelvis,
-                                    arm_anchor)
+    points, midline = _limb_anchors(positions, tree, template, present, node, feet_paths, both_feet, pelvis, arm_anchor)
 
     def side(first, second, axis):
         k_l, k_r = first - 1, second - 1
         p_l, p_r = present[first], present[second]
-        delta = jnp.where(p_l & p_r, points[k_l] - points[k_r],
-                          jnp.where(p_l, points[k_l] - midline[k_l],
-                                    jnp.where(p_r, midline[k_r] - points[k_r], 0.0)))
+        delta = jnp.where(
+            p_l & p_r,
+            points[k_l] - points[k_r],
+            jnp.where(p_l, points[k_l] - midline[k_l], jnp.where(p_r, midline[k_r] - points[k_r], 0.0)),
+        )
         return jnp.dot(delta, axis, precision=_HIGHEST)
 
     leg_margin = side(_FOOT_L, _FOOT_R, left)
@@ -223,8 +243,18 @@ def _left_right(positions, geo: Geodesics, tree: _RootedAt, template: TemplateDe
     return assign, jnp.stack([swap_arms, swap_legs]), jnp.stack([arm_margin, leg_margin]), left
 
 
-def _sides(graph: PaddedGraph, geo: Geodesics, template: TemplateDescriptors, scale, assign, left_right: bool,
-           arm_axis: str, arm_anchor: str, interior_hands: bool, interior_on_paths: bool) -> SideLabels:
+def _sides(
+    graph: PaddedGraph,
+    geo: Geodesics,
+    template: TemplateDescriptors,
+    scale,
+    assign,
+    left_right: bool,
+    arm_axis: str,
+    arm_anchor: str,
+    interior_hands: bool,
+    interior_on_paths: bool,
+) -> SideLabels:
     template = scale_template(template, scale)
     positions = jnp.asarray(graph.positions, jnp.float32)
     mask = jnp.asarray(graph.mask, bool)
@@ -237,8 +267,7 @@ def _sides(graph: PaddedGraph, geo: Geodesics, template: TemplateDescriptors, sc
     swaps = jnp.zeros(2, bool)
     left = jnp.zeros(3, jnp.float32)
     if left_right:
-        assign, swaps, margins, left = _left_right(positions, geo, tree, template, assign, pelvis, arm_axis,
-                                                   arm_anchor)
+        assign, swaps, margins, left = _left_right(positions, geo, tree, template, assign, pelvis, arm_axis, arm_anchor)
         # Again with the final labels.
         neck, pelvis = _interior_nodes(geo, mask, assign, template.interior, tree, interior_hands, interior_on_paths)
     ends = jnp.where(assign >= 0, geo.end_nodes[jnp.maximum(assign, 0)], -1)
@@ -246,8 +275,9 @@ def _sides(graph: PaddedGraph, geo: Geodesics, template: TemplateDescriptors, sc
     return SideLabels(nodes, assign, swaps, margins, left)
 
 
-_sides_jit = jax.jit(_sides, static_argnames=("left_right", "arm_axis", "arm_anchor", "interior_hands",
-                                              "interior_on_paths"))
+_sides_jit = jax.jit(
+    _sides, static_argnames=("left_right", "arm_axis", "arm_anchor", "interior_hands", "interior_on_paths")
+)
 
 
 #: How the arms' sides are judged (``MatchOptions.arm_axis``, ``arm_anchor``; see :func:`interior_and_sides`).
@@ -259,7 +289,7 @@ def interior_and_sides(
     graph: PaddedGraph,
     geodesics: Geodesics,
     template: TemplateDescriptors,
-    assign: Int[ArrayLike, "5"],
+    assign: Int[ArrayLike, 5],
     left_right: bool = True,
     arm_axis: str = "feet",
     arm_anchor: str = "torso",
@@ -322,7 +352,27 @@ def interior_and_sides(
         raise InputError(f"arm_anchor: expected one of {ARM_ANCHORS}, got {arm_anchor!r}")
     # Only the fields the stage reads go in: every array passed costs dispatch time.
     graph = PaddedGraph(graph.positions, None, graph.mask, None)
-    geodesics = Geodesics(geodesics.depth, geodesics.ancestors, geodesics.end_nodes, None, None, None,
-                          geodesics.node_to_end, None, None, None)
-    return _sides_jit(graph, geodesics, template, scale, np.asarray(assign, np.int32), bool(left_right), arm_axis,
-                      arm_anchor, bool(interior_hands), bool(interior_on_paths))
+    geodesics = Geodesics(
+        geodesics.depth,
+        geodesics.ancestors,
+        geodesics.end_nodes,
+        None,
+        None,
+        None,
+        geodesics.node_to_end,
+        None,
+        None,
+        None,
+    )
+    return _sides_jit(
+        graph,
+        geodesics,
+        template,
+        scale,
+        np.asarray(assign, np.int32),
+        bool(left_right),
+        arm_axis,
+        arm_anchor,
+        bool(interior_hands),
+        bool(interior_on_paths),
+    )

@@ -13,19 +13,41 @@ from jaxtyping import Float
 from jaxskel.errors import InputError
 
 JOINTS: tuple[str, ...] = (
-    "Head", "Neck", "Pelvis",
-    "ShoulderL", "ShoulderR", "ElbowL", "ElbowR", "HandL", "HandR",
-    "HipL", "HipR", "KneeL", "KneeR", "FootL", "FootR",
+    "Head",
+    "Neck",
+    "Pelvis",
+    "ShoulderL",
+    "ShoulderR",
+    "ElbowL",
+    "ElbowR",
+    "HandL",
+    "HandR",
+    "HipL",
+    "HipR",
+    "KneeL",
+    "KneeR",
+    "FootL",
+    "FootR",
 )
 JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINTS)}
 
 # Parent of each joint in the skeleton tree, rooted at the pelvis.
 PARENT: dict[str, str | None] = {
-    "Pelvis": None, "Neck": "Pelvis", "Head": "Neck",
-    "ShoulderL": "Neck", "ElbowL": "ShoulderL", "HandL": "ElbowL",
-    "ShoulderR": "Neck", "ElbowR": "ShoulderR", "HandR": "ElbowR",
-    "HipL": "Pelvis", "KneeL": "HipL", "FootL": "KneeL",
-    "HipR": "Pelvis", "KneeR": "HipR", "FootR": "KneeR",
+    "Pelvis": None,
+    "Neck": "Pelvis",
+    "Head": "Neck",
+    "ShoulderL": "Neck",
+    "ElbowL": "ShoulderL",
+    "HandL": "ElbowL",
+    "ShoulderR": "Neck",
+    "ElbowR": "ShoulderR",
+    "HandR": "ElbowR",
+    "HipL": "Pelvis",
+    "KneeL": "HipL",
+    "FootL": "KneeL",
+    "HipR": "Pelvis",
+    "KneeR": "HipR",
+    "FootR": "KneeR",
 }
 PARENT_INDEX: np.ndarray = np.array([-1 if PARENT[j] is None else JOINT_INDEX[PARENT[j]] for j in JOINTS])
 
@@ -51,7 +73,9 @@ LABELLED_JOINTS: tuple[str, ...] = END_JOINTS + INTERIOR_JOINTS
 # Joints the paper's Table 1 scores.
 LIMB_JOINTS: tuple[str, ...] = ("FootR", "FootL", "HandR", "HandL")
 # Left <-> right partner of each joint (itself for the midline).
-MIRROR: dict[str, str] = {j: (j[:-1] + {"L": "R", "R": "L"}[j[-1]]) if j[-1] in "LR" and j not in ("Head",) else j for j in JOINTS}
+MIRROR: dict[str, str] = {
+    j: (j[:-1] + {"L": "R", "R": "L"}[j[-1]]) if j[-1] in "LR" and j not in ("Head",) else j for j in JOINTS
+}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -73,7 +97,7 @@ class Template:
         object.__setattr__(self, "rest_positions", rest)
 
     @property
-    def bone_lengths(self) -> Float[np.ndarray, "B"]:
+    def bone_lengths(self) -> Float[np.ndarray, B]:
         """Length of each bone of :data:`BONES`, metres."""
         parent, child = np.array(BONES).T
         return np.linalg.norm(self.rest_positions[child] - self.rest_positions[parent], axis=-1)
@@ -86,10 +110,10 @@ class Template:
         for (p, c), length in zip(BONES, self.bone_lengths):
             dist[p, c] = dist[c, p] = length
         for k in range(n):  # Floyd-Warshall on 15 nodes
-            dist = np.minimum(dist, dist[:, k:k + 1] + dist[k:k + 1, :])
+            dist = np.minimum(dist, dist[:, k : k + 1] + dist[k : k + 1, :])
         return dist
 
-    def with_bone_lengths(self, lengths) -> "Template":
+    def with_bone_lengths(self, lengths) -> Template:
         """The same rest directions with other bone lengths (for bone-length estimation)."""
         lengths = np.asarray(lengths, dtype=np.float64)
         if lengths.shape != (len(BONES),) or np.any(lengths <= 0):
@@ -122,13 +146,21 @@ from jaxskel.mocap import AsfSkeleton, rest_positions  # noqa: E402  (mocap does
 # - Shoulder: tip of the clavicle (the shoulder joint); Elbow: tip of the humerus; Hip: tip of the
 #   hip joint bone (the hip joint centre); Knee: tip of the femur.
 CMU_JOINT_MAP: dict[str, str] = {
-    "Head": "head", "Neck": "thorax", "Pelvis": "root",
-    "ShoulderL": "lclavicle", "ShoulderR": "rclavicle",
-    "ElbowL": "lhumerus", "ElbowR": "rhumerus",
-    "HandL": "lhand", "HandR": "rhand",
-    "HipL": "lhipjoint", "HipR": "rhipjoint",
-    "KneeL": "lfemur", "KneeR": "rfemur",
-    "FootL": "lfoot", "FootR": "rfoot",
+    "Head": "head",
+    "Neck": "thorax",
+    "Pelvis": "root",
+    "ShoulderL": "lclavicle",
+    "ShoulderR": "rclavicle",
+    "ElbowL": "lhumerus",
+    "ElbowR": "rhumerus",
+    "HandL": "lhand",
+    "HandR": "rhand",
+    "HipL": "lhipjoint",
+    "HipR": "rhipjoint",
+    "KneeL": "lfemur",
+    "KneeR": "rfemur",
+    "FootL": "lfoot",
+    "FootR": "rfoot",
 }
 
 

@@ -35,12 +35,12 @@ class TemplateDescriptors(NamedTuple):
     """
 
     distances: Float[Array, "5 5"]
-    order: Int[Array, "5"]
+    order: Int[Array, 5]
     rows: Float[Array, "5 5"]
     interior: Float[Array, "2 5"]
     shoulder_offset: Float[Array, ""]
     hip_offset: Float[Array, ""]
-    leg_marks: Float[Array, "3"]
+    leg_marks: Float[Array, 3]
 
 
 # Ankle to toe tip along a foot's centre line, as a fraction of stature (the foot is ~15 % of
@@ -115,9 +115,13 @@ def template_descriptors(
         raise InputError(f"head_offset, hand_offset, foot_offset: expected finite lengths, got {offsets[[0, 1, 3]]}")
     geo = template.geodesic_distances()
     ends = [JOINT_INDEX[j] for j in END_JOINTS]
-    distances = _template_distances(template, paths, END_JOINTS) + (offsets[:, None] + offsets[None, :]) * (1.0 - np.eye(len(ends)))
+    distances = _template_distances(template, paths, END_JOINTS) + (offsets[:, None] + offsets[None, :]) * (
+        1.0 - np.eye(len(ends))
+    )
     if np.any(distances < 0):
-        raise InputError(f"head_offset, hand_offset, foot_offset: the offsets {offsets[[0, 1, 3]]} make distances negative")
+        raise InputError(
+            f"head_offset, hand_offset, foot_offset: the offsets {offsets[[0, 1, 3]]} make distances negative"
+        )
     order = np.argsort(distances[0], kind="stable")  # row 0 is the Head
     interior = _template_distances(template, paths, ("Neck", "Pelvis")) + offsets[None, :]
 
@@ -130,19 +134,28 @@ def template_descriptors(
         foot_length = FOOT_LENGTH_PER_STATURE * stature
     knee_to_foot = 0.5 * (bone("KneeL", "FootL") + bone("KneeR", "FootR")) + foot_offset
     if not (np.isfinite(foot_length) and 0 < foot_length < knee_to_foot):
-        raise InputError(f"foot_length: expected a positive length in metres below the knee-to-foot length {knee_to_foot:.3f}, got {foot_length}")
+        raise InputError(
+            f"foot_length: expected a positive length in metres below the knee-to-foot length {knee_to_foot:.3f}, got {foot_length}"
+        )
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     return TemplateDescriptors(
-        distances=f32(distances), order=jnp.asarray(order, jnp.int32), rows=f32(distances[:, order]),
+        distances=f32(distances),
+        order=jnp.asarray(order, jnp.int32),
+        rows=f32(distances[:, order]),
         interior=f32(interior),
         shoulder_offset=f32(0.5 * (bone("Neck", "ShoulderL") + bone("Neck", "ShoulderR"))),
         hip_offset=f32(0.5 * (bone("Pelvis", "HipL") + bone("Pelvis", "HipR"))),
-        leg_marks=f32([foot_length, knee_to_foot, knee_to_foot + bone("HipL", "KneeL") / 2 + bone("HipR", "KneeR") / 2]),
+        leg_marks=f32(
+            [foot_length, knee_to_foot, knee_to_foot + bone("HipL", "KneeL") / 2 + bone("HipR", "KneeR") / 2]
+        ),
     )
 
 
-def graph_scale(geodesics: Geodesics, template: TemplateDescriptors,
-                bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"]) -> Float[Array, ""]:
+def graph_scale(
+    geodesics: Geodesics,
+    template: TemplateDescriptors,
+    bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, 2],
+) -> Float[Array, ""]:
     """How much larger the graph is than the template: the farthest end node's distance to the
     root over the template's Head-to-foot distance, clipped to ``bounds``.
 
@@ -161,8 +174,12 @@ def graph_scale(geodesics: Geodesics, template: TemplateDescriptors,
     return scale_from_reach(geodesics.depth[jnp.maximum(geodesics.end_nodes, 0)], geodesics.end_mask, template, bounds)
 
 
-def scale_from_reach(reach: Float[ArrayLike, "N"], mask: Bool[ArrayLike, "N"], template: TemplateDescriptors,
-                     bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, "2"]) -> Float[Array, ""]:
+def scale_from_reach(
+    reach: Float[ArrayLike, N],
+    mask: Bool[ArrayLike, N],
+    template: TemplateDescriptors,
+    bounds: tuple[float | Float[ArrayLike, ""], float | Float[ArrayLike, ""]] | Float[ArrayLike, 2],
+) -> Float[Array, ""]:
     """The scale of :func:`graph_scale` from the distances ``reach`` (N,) of the end nodes (``mask``)
     to the node taken for the head (traceable)."""
     farthest = jnp.max(jnp.where(mask, reach, 0.0))
@@ -173,8 +190,10 @@ def scale_from_reach(reach: Float[ArrayLike, "N"], mask: Bool[ArrayLike, "N"], t
 def scale_template(template: TemplateDescriptors, scale) -> TemplateDescriptors:
     """The template with every length multiplied by ``scale``."""
     return template._replace(
-        distances=template.distances * scale, rows=template.rows * scale, interior=template.interior * scale,
-        shoulder_offset=template.shoulder_offset * scale, hip_offset=template.hip_offset * scale,
+        distances=template.distances * scale,
+        rows=template.rows * scale,
+        interior=template.interior * scale,
+        shoulder_offset=template.shoulder_offset * scale,
+        hip_offset=template.hip_offset * scale,
         leg_marks=template.leg_marks * scale,
     )
-

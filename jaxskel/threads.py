@@ -33,8 +33,10 @@ def _check_backend_not_started(what: str) -> None:
     from jax._src import xla_bridge
 
     if xla_bridge.backends_are_initialized():
-        raise InputError(f"{what}: JAX's CPU backend has already started, and its thread pool keeps the size it "
-                         "started with; call this before the first JAX computation (e.g. at the top of the script)")
+        raise InputError(
+            f"{what}: JAX's CPU backend has already started, and its thread pool keeps the size it "
+            "started with; call this before the first JAX computation (e.g. at the top of the script)"
+        )
 
 
 def limit_cpus(n: int) -> tuple[int, ...]:
@@ -44,8 +46,10 @@ def limit_cpus(n: int) -> tuple[int, ...]:
     if isinstance(n, bool) or int(n) != n or n < 1:
         raise InputError(f"limit_cpus: n must be a whole number of CPUs >= 1, got {n!r}")
     if not hasattr(os, "sched_setaffinity"):
-        raise InputError("limit_cpus: this platform cannot restrict a process's CPUs (os.sched_setaffinity is "
-                         "Linux-only); run without a CPU limit")
+        raise InputError(
+            "limit_cpus: this platform cannot restrict a process's CPUs (os.sched_setaffinity is "
+            "Linux-only); run without a CPU limit"
+        )
     _check_backend_not_started("limit_cpus")
     cpus = available_cpus()[: int(n)]
     os.sched_setaffinity(0, cpus)

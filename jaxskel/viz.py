@@ -14,8 +14,15 @@ from jaxskel import evaluate  # noqa: E402
 from jaxskel.skeleton import BONES, JOINTS, LABELLED_JOINTS  # noqa: E402
 
 PAPER_MEDIAN_BOUND_MM = 80.0  # Fig. 3a: every joint's median below 80 mm
-_LABEL_COLORS = {"Head": "tab:red", "HandL": "tab:blue", "HandR": "tab:cyan", "FootL": "tab:green",
-                 "FootR": "tab:olive", "Neck": "tab:purple", "Pelvis": "tab:brown"}
+_LABEL_COLORS = {
+    "Head": "tab:red",
+    "HandL": "tab:blue",
+    "HandR": "tab:cyan",
+    "FootL": "tab:green",
+    "FootR": "tab:olive",
+    "Neck": "tab:purple",
+    "Pelvis": "tab:brown",
+}
 
 
 def _save(fig, path: Path) -> Path:
@@ -58,7 +65,9 @@ def fig3b_within_curve(errors_mm: np.ndarray, ok: np.ndarray, path: Path) -> Pat
     return _save(fig, path)
 
 
-def fig4a_hand_over_time(frames: np.ndarray, errors_mm: np.ndarray, path: Path, joint: str = "HandL", sequence: str = "") -> Path:
+def fig4a_hand_over_time(
+    frames: np.ndarray, errors_mm: np.ndarray, path: Path, joint: str = "HandL", sequence: str = ""
+) -> Path:
     """A joint's error over time (paper's Fig. 4a: the left hand on 13_18)."""
     fig, ax = plt.subplots(figsize=(9, 3))
     ax.plot(frames, errors_mm, lw=0.8)
@@ -100,8 +109,17 @@ def draw_skeleton(ax, joints, color="k", label=None, lw=2.0):
         ax.plot(*joints[[p, c]].T, color=color, lw=lw, label=label if k == 0 else None)
 
 
-def frame_figure(path: Path, silhouettes=None, occupied_points=None, graph=None, labels=None,
-                 joints=None, truth=None, title: str = "", n_views: int = 3) -> Path:
+def frame_figure(
+    path: Path,
+    silhouettes=None,
+    occupied_points=None,
+    graph=None,
+    labels=None,
+    joints=None,
+    truth=None,
+    title: str = "",
+    n_views: int = 3,
+) -> Path:
     """One frame: silhouettes of a few cameras, then a 3D view of hull, graph, labels and skeletons.
 
     ``occupied_points`` (V, 3) world positions of occupied voxels; ``graph`` a ``SkeletalGraph``;

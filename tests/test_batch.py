@@ -51,8 +51,9 @@ def _recompute(frames_csv: Path) -> dict:
 
 @pytest.mark.slow
 def test_small_run_metrics_match_frames(cmu_dir, tmp_path):
-    metrics = _runner().run_config(TABLE1, overrides=SMALL + [f"data.cmu_dir={cmu_dir}"], out_dir=tmp_path, workers=1,
-                                   progress=False)
+    metrics = _runner().run_config(
+        TABLE1, overrides=SMALL + [f"data.cmu_dir={cmu_dir}"], out_dir=tmp_path, workers=1, progress=False
+    )
     on_disk = json.loads((tmp_path / "metrics.json").read_text())
     assert on_disk == json.loads(json.dumps(metrics))
     assert set(on_disk["sequences"]) == {"02_01", "16_11"}
@@ -114,14 +115,26 @@ def test_resume_reuses_frames_saved_in_other_chunks(tmp_path, monkeypatch):
     def fake_chunk(chunk):
         evaluated.extend(chunk.frames)
         n = len(chunk.frames)
-        return {"sequence": chunk.sequence, "frames": np.asarray(chunk.frames, np.int64), "status": np.full(n, "ok"),
-                "estimate": np.zeros((n, 15, 3)) + np.asarray(chunk.frames)[:, None, None], "truth": np.zeros((n, 15, 3)),
-                "times_ms": np.zeros((n, len(batch.STAGES))), "messages": np.full(n, ""), "grid": np.full(n, "")}
+        return {
+            "sequence": chunk.sequence,
+            "frames": np.asarray(chunk.frames, np.int64),
+            "status": np.full(n, "ok"),
+            "estimate": np.zeros((n, 15, 3)) + np.asarray(chunk.frames)[:, None, None],
+            "truth": np.zeros((n, 15, 3)),
+            "times_ms": np.zeros((n, len(batch.STAGES))),
+            "messages": np.full(n, ""),
+            "grid": np.full(n, ""),
+        }
 
     monkeypatch.setattr(batch, "process_chunk", fake_chunk)
     # An earlier run saved frames[0:3] in one chunk and frames[4] in another.
-    batch.save_chunk(tmp_path / "chunks" / "builtin" / f"{frames[0]:06d}.npz", fake_chunk(batch.Chunk(config, "builtin", frames[:3])))
-    batch.save_chunk(tmp_path / "chunks" / "builtin" / f"{frames[4]:06d}.npz", fake_chunk(batch.Chunk(config, "builtin", frames[4:5])))
+    batch.save_chunk(
+        tmp_path / "chunks" / "builtin" / f"{frames[0]:06d}.npz", fake_chunk(batch.Chunk(config, "builtin", frames[:3]))
+    )
+    batch.save_chunk(
+        tmp_path / "chunks" / "builtin" / f"{frames[4]:06d}.npz",
+        fake_chunk(batch.Chunk(config, "builtin", frames[4:5])),
+    )
     evaluated.clear()
     result = batch.run_batch(config, tmp_path, workers=1, progress=False, chunk_frames=2)
     assert evaluated == [frames[3]] + list(frames[5:])
@@ -171,10 +184,16 @@ def test_frames_carved_on_the_fallback_grid_are_recorded(tmp_path):
     so; without the fallback every frame keeps the small grid and is ``outside_grid``."""
     demo = REPO / "configs" / "demo.yaml"
     small = ["data.builtin_seconds=1.0", "data.frame_step=10", "report_timing=false", "grid.shape=[48, 48, 64]"]
-    with_fallback = _runner().run_config(demo, overrides=small + ["grid.fallback_shape=[96, 96, 128]"],
-                                         out_dir=tmp_path / "fallback", workers=1, progress=False)
-    alone = _runner().run_config(demo, overrides=small + ["grid.fallback_shape=null"], out_dir=tmp_path / "alone",
-                                 workers=1, progress=False)
+    with_fallback = _runner().run_config(
+        demo,
+        overrides=small + ["grid.fallback_shape=[96, 96, 128]"],
+        out_dir=tmp_path / "fallback",
+        workers=1,
+        progress=False,
+    )
+    alone = _runner().run_config(
+        demo, overrides=small + ["grid.fallback_shape=null"], out_dir=tmp_path / "alone", workers=1, progress=False
+    )
     n = with_fallback["total"]["frames"]
     assert n == alone["total"]["frames"] >= 3
     assert with_fallback["total"]["grid_counts"] == {"96x96x128": n}

@@ -22,9 +22,16 @@ def test_stages_run_in_the_table_s_order():
 
 
 def test_table_puts_the_paper_s_figure_beside_ours():
-    table = bench.format_table({"device": "cpu", "cpus": [0, 1], "stages": {
-        "carve": {"jaxskel_ms": 5.0, "numpy_ms": 60.0, "frames": 8},
-        "fit": {"jaxskel_ms": 0.5, "scipy_lm": {"ms": 4.0, "xtol": 0.03}}}})
+    table = bench.format_table(
+        {
+            "device": "cpu",
+            "cpus": [0, 1],
+            "stages": {
+                "carve": {"jaxskel_ms": 5.0, "numpy_ms": 60.0, "frames": 8},
+                "fit": {"jaxskel_ms": 0.5, "scipy_lm": {"ms": 4.0, "xtol": 0.03}},
+            },
+        }
+    )
     lines = table.splitlines()
     assert lines[0] == "device: cpu, 2 CPUs"
     assert any(line.split()[:3] == ["carve", "jaxskel_ms", "5.000"] and line.endswith("10.0 ms") for line in lines)

@@ -45,7 +45,8 @@ _MIDDLE = {
 }
 # CMU's order: root, left leg, right leg, spine and head, left arm, right arm.
 _ORDER = (
-    ["root"] + [f"l{b}" for b in ("hipjoint", "femur", "tibia", "foot", "toes")]
+    ["root"]
+    + [f"l{b}" for b in ("hipjoint", "femur", "tibia", "foot", "toes")]
     + [f"r{b}" for b in ("hipjoint", "femur", "tibia", "foot", "toes")]
     + ["lowerback", "upperback", "thorax", "lowerneck", "upperneck", "head"]
     + [f"l{b}" for b in ("clavicle", "humerus", "radius", "wrist", "hand", "fingers", "thumb")]
@@ -73,12 +74,17 @@ def winding_number(mesh, points):
     a, b, c = (mesh.vertices[mesh.faces[:, k]][None] - points[:, None] for k in range(3))
     la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
     det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-    dots = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc + np.einsum("pfi,pfi->pf", a, c) * lb + np.einsum("pfi,pfi->pf", b, c) * la
+    dots = (
+        la * lb * lc
+        + np.einsum("pfi,pfi->pf", a, b) * lc
+        + np.einsum("pfi,pfi->pf", a, c) * lb
+        + np.einsum("pfi,pfi->pf", b, c) * la
+    )
     return np.arctan2(det, dots).sum(axis=1) / (2 * np.pi)
 
 
 def inside(mesh, points, chunk=200):
-    return np.concatenate([winding_number(mesh, points[i:i + chunk]) > 0.5 for i in range(0, len(points), chunk)])
+    return np.concatenate([winding_number(mesh, points[i : i + chunk]) > 0.5 for i in range(0, len(points), chunk)])
 
 
 def gap(shape=BodyShape()):
@@ -113,7 +119,10 @@ def test_parts_are_convex_and_their_union_is_the_body(tpose_mesh):
     # points inside some part are inside the union, and the others outside it
     rng = np.random.default_rng(0)
     samples = rng.uniform(tpose_mesh.bounds[0], tpose_mesh.bounds[1], size=(1500, 3))
-    in_part = [np.all(np.einsum("pfi,fi->pf", samples[:, None] - p.triangles[None, :, 0], p.face_normals) < 0, axis=1) for p in parts]
+    in_part = [
+        np.all(np.einsum("pfi,fi->pf", samples[:, None] - p.triangles[None, :, 0], p.face_normals) < 0, axis=1)
+        for p in parts
+    ]
     in_parts = np.any(in_part, axis=0)
     assert 0.02 < in_parts.mean() < 0.5
     np.testing.assert_array_equal(in_parts, inside(tpose_mesh, samples))
@@ -135,7 +144,9 @@ def _check_contains_points(mesh, positions, names, shape=BodyShape()):
             point = point - gap(shape) * axis / np.linalg.norm(axis)
         points.append(point)
     points = np.array(points)
-    assert np.all(inside(mesh, points)), [n for n, ok in zip([n for n in names if n not in NOT_MODELLED], inside(mesh, points)) if not ok]
+    assert np.all(inside(mesh, points)), [
+        n for n, ok in zip([n for n in names if n not in NOT_MODELLED], inside(mesh, points)) if not ok
+    ]
 
 
 def test_contains_the_bone_points(tpose_mesh):
@@ -147,7 +158,11 @@ def test_reaches_tips_along_the_bones():
     positions, names = tpose()
     index = {n: i for i, n in enumerate(names)}
     parts = dict(zip(PART_NAMES, body.body_parts(positions, names)))
-    for part, tip, base in (("hand_l", "lfingers", "lradius"), ("foot_r", "rtoes", "rtibia"), ("head", "head", "upperneck")):
+    for part, tip, base in (
+        ("hand_l", "lfingers", "lradius"),
+        ("foot_r", "rtoes", "rtibia"),
+        ("head", "head", "upperneck"),
+    ):
         axis = positions[index[tip]] - positions[index[base]]
         axis /= np.linalg.norm(axis)
         reach = (parts[part].vertices - positions[index[base]]) @ axis

@@ -34,15 +34,23 @@ def test_bvh_known_answer(tmp_path):
     path = tmp_path / "hand.bvh"
     path.write_bytes(HAND_BVH.replace("\n", "\r\n").encode())
     bvh = mocap.read_bvh(path)
-    assert bvh.names == ("hips", "knee", "knee_end") and bvh.parents == (-1, 0, 1) and bvh.end_site == (False, False, True)
+    assert (
+        bvh.names == ("hips", "knee", "knee_end") and bvh.parents == (-1, 0, 1) and bvh.end_site == (False, False, True)
+    )
     positions, _ = mocap.bvh_forward_kinematics(bvh, length_scale=0.01, up="y")
     # Frame 2: knee R = Rz(90) Rx(90) (listed order), so the end offset (0,-10,0) -> Rx: (0,0,-10)
     # -> Rz: (0,0,-10). Frame 3: the hips' Rz(90) turns (0,-10,0) into (10,0,0) for both offsets.
-    y_up = np.array([
-        [[0, 100, 0], [0, 90, 0], [0, 80, 0]],
-        [[10, 100, 0], [10, 90, 0], [10, 90, -10]],
-        [[10, 100, 0], [20, 100, 0], [30, 100, 0]],
-    ], dtype=float) * 0.01
+    y_up = (
+        np.array(
+            [
+                [[0, 100, 0], [0, 90, 0], [0, 80, 0]],
+                [[10, 100, 0], [10, 90, 0], [10, 90, -10]],
+                [[10, 100, 0], [20, 100, 0], [30, 100, 0]],
+            ],
+            dtype=float,
+        )
+        * 0.01
+    )
     np.testing.assert_allclose(positions, y_up[..., [0, 2, 1]] * np.array([1, -1, 1]), atol=1e-12)
     z_up, _ = mocap.bvh_forward_kinematics(bvh, length_scale=0.01, up="z")
     np.testing.assert_allclose(z_up, y_up, atol=1e-12)
@@ -52,7 +60,13 @@ def test_bvh_write_read_identity(tmp_path):
     bvh = mocap.read_bvh(_write(tmp_path / "a.bvh", HAND_BVH))
     mocap.write_bvh(tmp_path / "b.bvh", bvh)
     again = mocap.read_bvh(tmp_path / "b.bvh")
-    assert (again.names, again.parents, again.channels, again.end_site, again.frame_time) == (bvh.names, bvh.parents, bvh.channels, bvh.end_site, bvh.frame_time)
+    assert (again.names, again.parents, again.channels, again.end_site, again.frame_time) == (
+        bvh.names,
+        bvh.parents,
+        bvh.channels,
+        bvh.end_site,
+        bvh.frame_time,
+    )
     np.testing.assert_array_equal(again.offsets, bvh.offsets)
     np.testing.assert_array_equal(again.values, bvh.values)
 
@@ -77,7 +91,9 @@ def _assert_bvh_matches_asf(skeleton, motion, tmp_path, rotation_order):
             point = name[: -len("_end")]
         else:
             point = skeleton.bone(name).parent
-        np.testing.assert_allclose(positions[:, k], expected[:, asf_index[point]], rtol=0, atol=BVH_ROUND_TRIP_TOL, err_msg=name)
+        np.testing.assert_allclose(
+            positions[:, k], expected[:, asf_index[point]], rtol=0, atol=BVH_ROUND_TRIP_TOL, err_msg=name
+        )
     assert bvh.frame_time == pytest.approx(1 / motion.frame_rate)
 
 
@@ -96,7 +112,11 @@ def test_bad_bvh(tmp_path):
         (HAND_BVH.replace("CHANNELS 3 Zrotation", "CHANNELS 3 Wrotation"), 9, r"CHANNELS: expected names"),
         (HAND_BVH.replace("Frames: 3", "Frames: 4"), 21, r"'Frames: 4' but 3 frame lines"),
         (HAND_BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 0"), 21, r"expected 9 values, got 8"),
-        (HAND_BVH.replace("OFFSET 0 -10 0\n    CHANNELS", "OFFSET 0 -1x 0\n    CHANNELS"), 8, r"OFFSET: expected 3 numbers"),
+        (
+            HAND_BVH.replace("OFFSET 0 -10 0\n    CHANNELS", "OFFSET 0 -1x 0\n    CHANNELS"),
+            8,
+            r"OFFSET: expected 3 numbers",
+        ),
         (HAND_BVH.replace("    End Site", "    End Sight"), 10, r"expected 'Site'"),
     ]
     for text, line, match in cases:

@@ -97,7 +97,9 @@ def _copy_without(source, target, tag=None):
 
 
 def test_xml_without_camera_matrix_names_file_and_node(silhouettes_dir, tmp_path):
-    bad = _copy_without(silhouettes_dir / INFOMCV / "cam1" / "config.xml", tmp_path / "camX" / "config.xml", "CameraMatrix")
+    bad = _copy_without(
+        silhouettes_dir / INFOMCV / "cam1" / "config.xml", tmp_path / "camX" / "config.xml", "CameraMatrix"
+    )
     with pytest.raises(ParseError, match="CameraMatrix") as info:
         calib.load_opencv_camera(bad, image_size=INFOMCV_SIZE)
     assert str(bad) in str(info.value)
@@ -116,7 +118,9 @@ def test_xml_image_size_from_argument_or_folder_image(silhouettes_dir, tmp_path)
     rig = calib.load_opencv_rig(tmp_path)
     assert rig.image_shape == (INFOMCV_SIZE[1], INFOMCV_SIZE[0])
     # a size stored in the file is used too
-    text = config.read_text().replace("</opencv_storage>", "<image_width>320</image_width><image_height>240</image_height></opencv_storage>")
+    text = config.read_text().replace(
+        "</opencv_storage>", "<image_width>320</image_width><image_height>240</image_height></opencv_storage>"
+    )
     config.write_text(text)
     assert calib.load_opencv_camera(config).width == 320
 

@@ -43,8 +43,13 @@ def independent_projection(K, rvec, t, dist, points):
 def random_camera(rng, dist_scale=1.0):
     rvec = rng.normal(size=3)
     R = Rotation.from_rotvec(rvec).as_matrix()
-    K = np.array([[rng.uniform(400, 900), rng.uniform(-2, 2), rng.uniform(300, 340)],
-                  [0, rng.uniform(400, 900), rng.uniform(220, 260)], [0, 0, 1]])
+    K = np.array(
+        [
+            [rng.uniform(400, 900), rng.uniform(-2, 2), rng.uniform(300, 340)],
+            [0, rng.uniform(400, 900), rng.uniform(220, 260)],
+            [0, 0, 1],
+        ]
+    )
     dist = dist_scale * np.array([-0.3, 0.15, 1e-3, -5e-4, -0.05]) * rng.uniform(0.5, 1.0, size=5)
     t = rng.normal(size=3) + [0, 0, 5]
     return rvec, cam.Camera(K=K, R=R, t=t, width=640, height=480, dist=dist, name="rnd")
@@ -55,10 +60,14 @@ def test_projection_matches_independent_formula_with_distortion():
     for _ in range(5):
         rvec, c = random_camera(rng)
         # points in front of the camera, spread over the field of view
-        xc = np.column_stack([rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.4, 0.4, 200), np.ones(200)]) * rng.uniform(1, 8, (200, 1))
+        xc = np.column_stack([rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.4, 0.4, 200), np.ones(200)]) * rng.uniform(
+            1, 8, (200, 1)
+        )
         world = (xc - c.t) @ c.R  # R^T (x_c - t)
         uv, depth = c.project(world)
-        np.testing.assert_allclose(uv, independent_projection(c.K, rvec, c.t, c.dist, world), atol=PROJECTION_TOL_PX, rtol=0)
+        np.testing.assert_allclose(
+            uv, independent_projection(c.K, rvec, c.t, c.dist, world), atol=PROJECTION_TOL_PX, rtol=0
+        )
         np.testing.assert_allclose(depth, xc[:, 2], rtol=1e-12)
         as_jax = lambda x: jnp.asarray(x, dtype=jnp.float32)  # noqa: E731
         uv_jax, _ = cam.project_points_jax(as_jax(c.K), as_jax(c.R), as_jax(c.t), as_jax(c.dist), as_jax(world))
@@ -165,7 +174,9 @@ def test_ring_rig_prefixes_are_spread_around_the_ring():
 
 
 def test_ring_rig_options():
-    rig = cam.ring_rig(n_cameras=3, radius=2.0, heights=(1.5,), target=(1.0, 2.0, 1.0), center_xy=(1.0, 2.0), width=320, height=240)
+    rig = cam.ring_rig(
+        n_cameras=3, radius=2.0, heights=(1.5,), target=(1.0, 2.0, 1.0), center_xy=(1.0, 2.0), width=320, height=240
+    )
     np.testing.assert_allclose(np.hypot(rig.centers[:, 0] - 1.0, rig.centers[:, 1] - 2.0), 2.0)
     for c in rig.cameras:
         (u, v), _ = c.project(np.array([1.0, 2.0, 1.0]))

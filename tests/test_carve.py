@@ -38,12 +38,20 @@ def random_rig(rng, grid: GridSpec, n_cameras: int, width: int = 64, height: int
         azimuth = rng.uniform(0, 2 * np.pi)
         elevation = rng.uniform(-0.3, 0.8)
         distance = rng.uniform(1.8, 3.0)
-        eye = centre + distance * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        eye = centre + distance * np.array(
+            [np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)]
+        )
         target = centre + rng.normal(scale=0.15, size=3)
         fov = rng.uniform(25, 45) if k % 3 else rng.uniform(12, 18)  # every third camera sees part of the grid
         dist = None
         if distortion and k % 2:
-            dist = (rng.uniform(-0.3, 0.3), rng.uniform(-0.1, 0.1), rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(-0.05, 0.05))
+            dist = (
+                rng.uniform(-0.3, 0.3),
+                rng.uniform(-0.1, 0.1),
+                rng.uniform(-0.01, 0.01),
+                rng.uniform(-0.01, 0.01),
+                rng.uniform(-0.05, 0.05),
+            )
         cameras.append(look_at_camera(eye, target, width=width, height=height, fov_deg=fov, name=f"r{k}", dist=dist))
     return Rig(tuple(cameras))
 
@@ -123,7 +131,9 @@ def test_same_voxels_with_odd_image_sizes_and_a_camera_inside_the_grid(seed):
     rig = Rig(rig.cameras + (inside,))
     silhouettes = random_silhouettes(rng, rig)
     for min_views in (1, 2):
-        assert_matches_reference(carve.carve_hull(silhouettes, rig, grid, min_views=min_views), silhouettes, rig, grid, min_views)
+        assert_matches_reference(
+            carve.carve_hull(silhouettes, rig, grid, min_views=min_views), silhouettes, rig, grid, min_views
+        )
 
 
 @pytest.mark.slow
@@ -137,7 +147,9 @@ def test_reference_match_does_not_depend_on_the_fast_path():
     roomy = carve.make_carver(rig, grid.shape, grid.voxel_size)
     a = assert_matches_reference(small.hull(silhouettes, grid.origin), silhouettes, rig, grid)
     b = np.asarray(roomy.hull(silhouettes, grid.origin))
-    assert np.array_equal(np.asarray(small.hull(silhouettes, grid.origin)), b) or np.all((a != b) <= ambiguous_voxels(rig, grid))
+    assert np.array_equal(np.asarray(small.hull(silhouettes, grid.origin)), b) or np.all(
+        (a != b) <= ambiguous_voxels(rig, grid)
+    )
 
 
 def test_uint8_silhouettes_equal_bool():
@@ -160,7 +172,9 @@ def test_projection_matches_camera_project_points_jax():
     points = jnp.asarray(grid.centers().reshape(-1, 3), jnp.float32)
     for c, cam in enumerate(rig.cameras):
         u, v, depth = carve._project(carver.cams, c, carver.distorted, points[:, 0], points[:, 1], points[:, 2])
-        uv_ref, depth_ref = project_points_jax(*(jnp.asarray(a, jnp.float32) for a in (cam.K, cam.R, cam.t, cam.dist)), points)
+        uv_ref, depth_ref = project_points_jax(
+            *(jnp.asarray(a, jnp.float32) for a in (cam.K, cam.R, cam.t, cam.dist)), points
+        )
         np.testing.assert_allclose(np.asarray(u), np.asarray(uv_ref[:, 0]), atol=PROJECTION_TOL_PX, rtol=0)
         np.testing.assert_allclose(np.asarray(v), np.asarray(uv_ref[:, 1]), atol=PROJECTION_TOL_PX, rtol=0)
         np.testing.assert_allclose(np.asarray(depth), np.asarray(depth_ref), atol=1e-5, rtol=0)
@@ -242,7 +256,9 @@ def test_precomputed_pixel_tables_carve_the_reference_voxels():
             peer = carve.carve_hull_tables(silhouettes, tables, grid, min_views=min_views)
             assert assert_matches_reference(peer, silhouettes, rig, grid, min_views).any()
     beyond = grid.with_origin(np.asarray(lattice.origin) + (np.asarray(lattice.shape) - 8) * lattice.voxel_size)
-    np.testing.assert_array_equal(carve.carve_hull_tables(silhouettes, tables, beyond), carve.carve_hull_numpy(silhouettes, rig, beyond))
+    np.testing.assert_array_equal(
+        carve.carve_hull_tables(silhouettes, tables, beyond), carve.carve_hull_numpy(silhouettes, rig, beyond)
+    )
     with pytest.raises(InputError, match="lattice"):
         carve.carve_hull_tables(silhouettes, tables, grid.with_origin(np.asarray(grid.origin) + 0.01))
 
@@ -252,9 +268,13 @@ def test_carve_hull_caches_carvers_by_the_rig_s_values():
     same = camera.ring_rig(n_cameras=4, width=64, height=48)  # an equal rig, another object
     grid = GridSpec(shape=(16, 16, 16), voxel_size=0.1, origin=(-0.8, -0.8, 0.0))
     assert same is not rig
-    assert carve._cached_carver(rig, grid.shape, grid.voxel_size, 2) is carve._cached_carver(same, grid.shape, grid.voxel_size, 2)
+    assert carve._cached_carver(rig, grid.shape, grid.voxel_size, 2) is carve._cached_carver(
+        same, grid.shape, grid.voxel_size, 2
+    )
     other = camera.ring_rig(n_cameras=4, width=64, height=48, radius=4.0)
-    assert carve._cached_carver(other, grid.shape, grid.voxel_size, 2) is not carve._cached_carver(rig, grid.shape, grid.voxel_size, 2)
+    assert carve._cached_carver(other, grid.shape, grid.voxel_size, 2) is not carve._cached_carver(
+        rig, grid.shape, grid.voxel_size, 2
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,8 +364,10 @@ def test_new_frames_and_origins_do_not_recompile():
     grid = GridSpec(shape=(24, 24, 16), voxel_size=0.03, origin=(-0.36, -0.36, 0.0))
     rig = random_rig(rng, grid, n_cameras=4)
     carver = carve.make_carver(rig, grid.shape, grid.voxel_size)
-    kernels = {**{f"single.{k}": f for k, f in carver._kernels["single"].items()},
-               **{f"batched.{k}": f for k, f in carver._kernels["batched"].items()}}
+    kernels = {
+        **{f"single.{k}": f for k, f in carver._kernels["single"].items()},
+        **{f"batched.{k}": f for k, f in carver._kernels["batched"].items()},
+    }
 
     def run(seed, origin):
         local = np.random.default_rng(seed)
@@ -469,4 +491,6 @@ def test_hull_contains_the_body(cmu_dir, trial, frame):
     deep = deep_inside(body.body_polytopes(pose, names), result.grid, depth=result.grid.voxel_size * math.sqrt(3) / 2)
     assert deep.sum() > 5000
     missing = deep & ~result.occupancy
-    assert not missing.any(), f"{int(missing.sum())} of {int(deep.sum())} voxels deep inside the body are not in the hull"
+    assert not missing.any(), (
+        f"{int(missing.sum())} of {int(deep.sum())} voxels deep inside the body are not in the hull"
+    )

@@ -49,7 +49,9 @@ def test_run_missing_config(capsys):
 def test_run_config_with_an_unknown_key(capsys, in_tmp):
     (in_tmp / "bad.yaml").write_text("name: x\ngrid:\n  voxel_sise: 0.02\n")
     code, _, err = run_cli(capsys, "run", "bad.yaml")
-    assert_one_line_error(code, err, "bad.yaml:3: key 'grid.voxel_sise': unknown key (known: fallback_shape, shape, voxel_size)")
+    assert_one_line_error(
+        code, err, "bad.yaml:3: key 'grid.voxel_sise': unknown key (known: fallback_shape, shape, voxel_size)"
+    )
 
 
 def test_debug_shows_the_traceback(capsys, in_tmp):
@@ -60,12 +62,18 @@ def test_debug_shows_the_traceback(capsys, in_tmp):
     assert err.strip().splitlines()[-1].startswith("jaxskel: error: bad.yaml:3: key 'grid.voxel_sise'")
 
 
-@pytest.mark.parametrize("text, fragments", [
-    ("grid:\n  voxel_size: -0.01\n", ["c.yaml:2: key 'grid.voxel_size': expected a positive number of metres, got -0.01"]),
-    ("data:\n  frame_step: fast\n", ["c.yaml:2: key 'data.frame_step': expected an integer, got 'fast'"]),
-    ("data: [\n", ["c.yaml:2: invalid YAML"]),  # PyYAML's message spans lines: printed as one
-    ("extends: base.yaml\n", ["c.yaml:1: key 'extends': ", "base.yaml: file not found"]),
-])
+@pytest.mark.parametrize(
+    "text, fragments",
+    [
+        (
+            "grid:\n  voxel_size: -0.01\n",
+            ["c.yaml:2: key 'grid.voxel_size': expected a positive number of metres, got -0.01"],
+        ),
+        ("data:\n  frame_step: fast\n", ["c.yaml:2: key 'data.frame_step': expected an integer, got 'fast'"]),
+        ("data: [\n", ["c.yaml:2: invalid YAML"]),  # PyYAML's message spans lines: printed as one
+        ("extends: base.yaml\n", ["c.yaml:1: key 'extends': ", "base.yaml: file not found"]),
+    ],
+)
 def test_run_bad_configs(capsys, in_tmp, text, fragments):
     (in_tmp / "c.yaml").write_text(text)
     code, _, err = run_cli(capsys, "run", "c.yaml")
@@ -96,17 +104,32 @@ def test_run_config_naming_a_missing_cmu_folder(capsys, in_tmp):
     assert not (in_tmp / "out").exists()
 
 
-@pytest.mark.parametrize("files, sets, message", [
-    ({"c.yaml": "name: x\n"}, ["match.cost=nonsense"],
-     "--set match.cost=nonsense: key 'match.cost': expected one of ['abs', 'huber', 'relative', 'squared']"),
-    ({"c.yaml": "name: x\nmatch: {cots: abs}\n"}, [],
-     "c.yaml:2: key 'match.cots': unknown key (known: arm_anchor, arm_axis, cost, cost_param, gamma, "),
-    ({"c.yaml": ""}, [], "c.yaml: the config is empty"),
-    ({"base.yaml": "name: b\nscoop:\n  block: 3\n", "c.yaml": "extends: base.yaml\nname: x\n"}, [],
-     "base.yaml:3: key 'scoop.block': expected 1 or 2 (voxels per block side), got 3"),
-    ({"c.yaml": "name: x\nmethod: paper\nfit:\n  solver: newton\n"}, [],
-     "c.yaml:4: key 'fit.solver': expected one of ('levenberg_marquardt', 'gauss_newton', 'dogleg'), got 'newton'"),
-])
+@pytest.mark.parametrize(
+    "files, sets, message",
+    [
+        (
+            {"c.yaml": "name: x\n"},
+            ["match.cost=nonsense"],
+            "--set match.cost=nonsense: key 'match.cost': expected one of ['abs', 'huber', 'relative', 'squared']",
+        ),
+        (
+            {"c.yaml": "name: x\nmatch: {cots: abs}\n"},
+            [],
+            "c.yaml:2: key 'match.cots': unknown key (known: arm_anchor, arm_axis, cost, cost_param, gamma, ",
+        ),
+        ({"c.yaml": ""}, [], "c.yaml: the config is empty"),
+        (
+            {"base.yaml": "name: b\nscoop:\n  block: 3\n", "c.yaml": "extends: base.yaml\nname: x\n"},
+            [],
+            "base.yaml:3: key 'scoop.block': expected 1 or 2 (voxels per block side), got 3",
+        ),
+        (
+            {"c.yaml": "name: x\nmethod: paper\nfit:\n  solver: newton\n"},
+            [],
+            "c.yaml:4: key 'fit.solver': expected one of ('levenberg_marquardt', 'gauss_newton', 'dogleg'), got 'newton'",
+        ),
+    ],
+)
 def test_bad_stage_configs_fail_before_any_frame_and_write_nothing(capsys, in_tmp, monkeypatch, files, sets, message):
     from jaxskel import batch
 
@@ -128,14 +151,20 @@ def test_bad_stage_configs_fail_before_any_frame_and_write_nothing(capsys, in_tm
 
 def test_estimate_with_a_missing_rig(capsys):
     code, _, err = run_cli(capsys, "estimate", "--rig", "nowhere", "--silhouettes", "masks", "--out", "out")
-    assert_one_line_error(code, err, "--rig: expected a rig YAML file or a folder of <camera>/config.xml, got nowhere (not found)")
+    assert_one_line_error(
+        code, err, "--rig: expected a rig YAML file or a folder of <camera>/config.xml, got nowhere (not found)"
+    )
 
 
 @pytest.fixture
 def tiny_rig(in_tmp):
     """A 2-camera rig YAML of 8 x 6 images and a folder with one all-foreground mask per camera."""
-    rig = camera.Rig(tuple(camera.look_at_camera(c, (0, 0, 1), width=8, height=6, name=n)
-                           for n, c in (("a", (3, 0, 1)), ("b", (-3, 0, 1)))))
+    rig = camera.Rig(
+        tuple(
+            camera.look_at_camera(c, (0, 0, 1), width=8, height=6, name=n)
+            for n, c in (("a", (3, 0, 1)), ("b", (-3, 0, 1)))
+        )
+    )
     calib.save_rig(rig, in_tmp / "rig.yaml")
     for name in rig.names:
         (in_tmp / "masks" / name).mkdir(parents=True)
@@ -161,11 +190,15 @@ def test_estimate_with_a_bad_rig_file(capsys, tiny_rig):
     (tiny_rig / "rig.yaml").write_text(text.replace("width: 8", "width: 8.5", 1))
     code, _, err = run_cli(capsys, "estimate", "--rig", "rig.yaml", "--silhouettes", "masks", "--out", "out")
     line = next(n for n, t in enumerate(text.splitlines(), 1) if "width: 8" in t)
-    assert_one_line_error(code, err, f"rig.yaml:{line}: cameras[0].width: expected a positive integer number of pixels, got 8.5")
+    assert_one_line_error(
+        code, err, f"rig.yaml:{line}: cameras[0].width: expected a positive integer number of pixels, got 8.5"
+    )
 
 
 def test_estimate_with_a_bad_height(capsys, tiny_rig):
-    code, _, err = run_cli(capsys, "estimate", "--rig", "rig.yaml", "--silhouettes", "masks", "--out", "out", "--height", "17.5")
+    code, _, err = run_cli(
+        capsys, "estimate", "--rig", "rig.yaml", "--silhouettes", "masks", "--out", "out", "--height", "17.5"
+    )
     assert_one_line_error(code, err, "--height: expected a stature in metres between 0.5 and 2.5, got 17.5")
 
 

@@ -83,15 +83,18 @@ def _error(path, overrides=()) -> str:
 def test_a_bad_value_from_set_names_the_set_and_the_choices(tmp_path):
     (tmp_path / "c.yaml").write_text("name: c\n")
     message = _error(tmp_path / "c.yaml", ["match.cost=nonsense"])
-    assert message.startswith("--set match.cost=nonsense: key 'match.cost': expected one of ['abs', 'huber', 'relative', "
-                              "'squared']"), message
+    assert message.startswith(
+        "--set match.cost=nonsense: key 'match.cost': expected one of ['abs', 'huber', 'relative', 'squared']"
+    ), message
     assert message.endswith("got 'nonsense'")
 
 
 def test_an_unknown_stage_key_in_a_file_names_the_line_and_the_known_keys(tmp_path):
     (tmp_path / "c.yaml").write_text("name: c\nmatch: {cots: abs}\n")
     message = _error(tmp_path / "c.yaml")
-    assert message.startswith(f"{tmp_path / 'c.yaml'}:2: key 'match.cots': unknown key (known: arm_anchor, arm_axis, cost, ")
+    assert message.startswith(
+        f"{tmp_path / 'c.yaml'}:2: key 'match.cots': unknown key (known: arm_anchor, arm_axis, cost, "
+    )
 
 
 def test_an_empty_config_is_an_error(tmp_path):
@@ -107,16 +110,19 @@ def test_a_bad_value_in_an_extended_file_names_that_file_and_line(tmp_path):
     assert message == f"{tmp_path / 'base.yaml'}:3: key 'scoop.block': expected 1 or 2 (voxels per block side), got 3"
 
 
-@pytest.mark.parametrize("text, key", [
-    ("fit:\n  solver: newton\n", "fit.solver"),
-    ("fit:\n  bone_weight: heavy\n", "fit.bone_weight"),
-    ("elbows:\n  reach: -1\n", "elbows.reach"),
-    ("chest:\n  slab: [0.3, 0.1]\n", "chest.slab"),
-    ("prune:\n  rise_weight: -0.5\n", "prune.rise_weight"),
-    ("carve:\n  min_views: 11\n", "carve.min_views"),
-    ("template:\n  paths: curved\n", "template.paths"),
-    ("method: papr\n", "method"),
-])
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("fit:\n  solver: newton\n", "fit.solver"),
+        ("fit:\n  bone_weight: heavy\n", "fit.bone_weight"),
+        ("elbows:\n  reach: -1\n", "elbows.reach"),
+        ("chest:\n  slab: [0.3, 0.1]\n", "chest.slab"),
+        ("prune:\n  rise_weight: -0.5\n", "prune.rise_weight"),
+        ("carve:\n  min_views: 11\n", "carve.min_views"),
+        ("template:\n  paths: curved\n", "template.paths"),
+        ("method: papr\n", "method"),
+    ],
+)
 def test_bad_stage_values_name_key_and_line(tmp_path, text, key):
     (tmp_path / "c.yaml").write_text("name: c\n" + text)
     message = _error(tmp_path / "c.yaml")
@@ -125,10 +131,14 @@ def test_bad_stage_values_name_key_and_line(tmp_path, text, key):
 
 
 def test_a_bad_sweep_value_fails_as_the_config_loads(tmp_path):
-    (tmp_path / "c.yaml").write_text("name: c\nexperiment: sweep\nsweep:\n  key: match.cost\n  values: [abs, nonsense]\n")
+    (tmp_path / "c.yaml").write_text(
+        "name: c\nexperiment: sweep\nsweep:\n  key: match.cost\n  values: [abs, nonsense]\n"
+    )
     assert "key 'sweep.values[1]': match.cost: expected one of" in _error(tmp_path / "c.yaml")
     (tmp_path / "c.yaml").write_text("name: c\nexperiment: sweep\nsweep:\n  key: method\n  values: [default, paper]\n")
-    assert _error(tmp_path / "c.yaml").startswith(f"{tmp_path / 'c.yaml'}:4: key 'sweep.key': expected a key other than method")
+    assert _error(tmp_path / "c.yaml").startswith(
+        f"{tmp_path / 'c.yaml'}:4: key 'sweep.key': expected a key other than method"
+    )
 
 
 def test_method_paper_gives_the_paper_options_and_explicit_keys_override_them(tmp_path):
@@ -136,8 +146,10 @@ def test_method_paper_gives_the_paper_options_and_explicit_keys_override_them(tm
 
     assert batch.pipeline_options(load_config(CONFIG_DIR / "paper.yaml")) == pipeline.PAPER_OPTIONS
     assert batch.pipeline_options(load_config(CONFIG_DIR / "table1.yaml")) == pipeline.PipelineOptions()
-    (tmp_path / "c.yaml").write_text("extends: " + str(CONFIG_DIR / "paper.yaml") + "\nname: c\n"
-                                     "match: {normalize_scale: true}\ngrid: {fallback_shape: [128, 128, 144]}\n")
+    (tmp_path / "c.yaml").write_text(
+        "extends: " + str(CONFIG_DIR / "paper.yaml") + "\nname: c\n"
+        "match: {normalize_scale: true}\ngrid: {fallback_shape: [128, 128, 144]}\n"
+    )
     options = batch.pipeline_options(load_config(tmp_path / "c.yaml", ["elbows.tolerance=0.05"]))
     assert options.match == dataclasses.replace(pipeline.PAPER_OPTIONS.match, normalize_scale=True)
     assert options.fallback_grid_shape == (128, 128, 144) and options.elbows.tolerance == 0.05

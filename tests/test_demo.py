@@ -21,8 +21,14 @@ def test_the_demo_runs_configs_demo_yaml():
 @pytest.mark.slow
 def test_demo_and_run_evaluate_the_same_frames_into_the_same_files(tmp_path, monkeypatch):
     short = ["data.builtin_seconds=1.0", "data.frame_step=10", "report_timing=false"]
-    monkeypatch.setattr(demo, "DEMO_YAML", demo.DEMO_YAML.replace("builtin_seconds: 4.0", "builtin_seconds: 1.0")
-                        .replace("frame_step: 4", "frame_step: 10") + "report_timing: false\n")
+    monkeypatch.setattr(
+        demo,
+        "DEMO_YAML",
+        demo.DEMO_YAML.replace("builtin_seconds: 4.0", "builtin_seconds: 1.0").replace(
+            "frame_step: 4", "frame_step: 10"
+        )
+        + "report_timing: false\n",
+    )
     shown = demo.run_demo(tmp_path / "demo", progress=False)
     ran = experiment.run_config(DEMO, overrides=short, out_dir=tmp_path / "run", workers=1, progress=False)
     assert shown == ran
@@ -33,4 +39,6 @@ def test_demo_and_run_evaluate_the_same_frames_into_the_same_files(tmp_path, mon
     np.testing.assert_array_equal(a["errors_mm"], b["errors_mm"])
     figures = {p.name for p in (tmp_path / "demo" / "figures").iterdir()}
     assert figures == {p.name for p in (tmp_path / "run" / "figures").iterdir()} | {"frame.png"}
-    assert json.loads((tmp_path / "demo" / "metrics.json").read_text()) == json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert json.loads((tmp_path / "demo" / "metrics.json").read_text()) == json.loads(
+        (tmp_path / "run" / "metrics.json").read_text()
+    )

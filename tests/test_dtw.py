@@ -40,8 +40,12 @@ def test_dtw_reads_a_padded_prefix():
     a, b = rng.uniform(0, 2, 16), rng.uniform(0, 2, 5)
     for n in (1, 4, 9, 16):
         padded = np.concatenate([a[:n], rng.uniform(-5, 5, 16 - n)])
-        np.testing.assert_allclose(float(dtw.dtw_cost(padded, b, a_len=n)), dtw_reference(a[:n], b), rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(dtw.dtw_cost(padded, b, a_len=n, b_len=3)), dtw_reference(a[:n], b[:3]), rtol=DTW_RTOL, atol=DTW_ATOL)
+        np.testing.assert_allclose(
+            float(dtw.dtw_cost(padded, b, a_len=n)), dtw_reference(a[:n], b), rtol=DTW_RTOL, atol=DTW_ATOL
+        )
+        np.testing.assert_allclose(
+            float(dtw.dtw_cost(padded, b, a_len=n, b_len=3)), dtw_reference(a[:n], b[:3]), rtol=DTW_RTOL, atol=DTW_ATOL
+        )
     assert np.isinf(float(dtw.dtw_cost(a, b, a_len=0)))
 
 
@@ -57,12 +61,21 @@ def test_dtw_equals_dtaidistance(seed):
     rng = np.random.default_rng(seed)
     for n, m in [(5, 5), (9, 5), (16, 5), (4, 13), (31, 22)]:
         a, b = rng.uniform(0, 2.5, n), rng.uniform(0, 2.5, m)
-        np.testing.assert_allclose(float(dtw.dtw_cost(a, b, cost="abs")),
-                                   dtai.distance(a, b, inner_dist="euclidean"), rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(dtw.dtw_cost(a, b, cost="squared")),
-                                   dtai.distance(a, b) ** 2, rtol=DTW_RTOL, atol=DTW_ATOL)
-        np.testing.assert_allclose(float(dtw.dtw_cost(a, b, cost="abs")),
-                                   dtai.distance_fast(a, b, inner_dist="euclidean"), rtol=DTW_RTOL, atol=DTW_ATOL)
+        np.testing.assert_allclose(
+            float(dtw.dtw_cost(a, b, cost="abs")),
+            dtai.distance(a, b, inner_dist="euclidean"),
+            rtol=DTW_RTOL,
+            atol=DTW_ATOL,
+        )
+        np.testing.assert_allclose(
+            float(dtw.dtw_cost(a, b, cost="squared")), dtai.distance(a, b) ** 2, rtol=DTW_RTOL, atol=DTW_ATOL
+        )
+        np.testing.assert_allclose(
+            float(dtw.dtw_cost(a, b, cost="abs")),
+            dtai.distance_fast(a, b, inner_dist="euclidean"),
+            rtol=DTW_RTOL,
+            atol=DTW_ATOL,
+        )
 
 
 def test_user_costs_and_registry():
@@ -72,11 +85,19 @@ def test_user_costs_and_registry():
     rng = np.random.default_rng(3)
     a, b = rng.uniform(0, 2, 9), rng.uniform(0, 2, 5)
     two_args = lambda x, y: jnp.abs(x - y) ** 1.5  # noqa: E731
-    np.testing.assert_allclose(float(dtw.dtw_cost(a, b, cost=two_args)),
-                               dtw_reference(a, b, lambda x, y: abs(x - y) ** 1.5), rtol=DTW_RTOL, atol=DTW_ATOL)
+    np.testing.assert_allclose(
+        float(dtw.dtw_cost(a, b, cost=two_args)),
+        dtw_reference(a, b, lambda x, y: abs(x - y) ** 1.5),
+        rtol=DTW_RTOL,
+        atol=DTW_ATOL,
+    )
     three_args = lambda x, y, p: p * jnp.abs(x - y)  # noqa: E731
-    np.testing.assert_allclose(float(dtw.dtw_cost(a, b, cost=three_args, cost_param=3.0)),
-                               3.0 * dtw_reference(a, b), rtol=DTW_RTOL, atol=DTW_ATOL)
+    np.testing.assert_allclose(
+        float(dtw.dtw_cost(a, b, cost=three_args, cost_param=3.0)),
+        3.0 * dtw_reference(a, b),
+        rtol=DTW_RTOL,
+        atol=DTW_ATOL,
+    )
     assert set(dtw.LOCAL_COSTS) >= {"abs", "squared", "relative", "huber"}
     assert float(dtw.LOCAL_COSTS["relative"](jnp.float32(0), jnp.float32(0), 0.0)) == 0.0  # safe at 0
 
@@ -91,7 +112,9 @@ def test_cost_matrix_is_eq4_row_by_row():
         costs = np.asarray(dtw.cost_matrix(end_matrix, count, td, cost="huber", cost_param=0.1))
         for i in range(count):
             for j in range(5):
-                want = dtw_reference(end_matrix[i, :count], np.asarray(td.rows)[j], lambda x, y: COST_REFERENCES["huber"](x, y, 0.1))
+                want = dtw_reference(
+                    end_matrix[i, :count], np.asarray(td.rows)[j], lambda x, y: COST_REFERENCES["huber"](x, y, 0.1)
+                )
                 np.testing.assert_allclose(costs[i, j], want, rtol=DTW_RTOL, atol=DTW_ATOL)
         assert np.all(np.isinf(costs[count:]))
 
@@ -106,7 +129,9 @@ def test_soft_dtw_tends_to_hard_dtw():
         for gamma in (0.1, 0.01, 1e-3, 1e-4):
             soft = float(dtw.soft_dtw_cost(a, b, gamma))
             assert hard - gamma * np.log(3) * (n + m) - DTW_ATOL <= soft <= hard + DTW_ATOL
-        np.testing.assert_allclose(float(dtw.soft_dtw_cost(a, b, 1e-4)), hard, atol=1e-4 * np.log(3) * (n + m) + DTW_ATOL)
+        np.testing.assert_allclose(
+            float(dtw.soft_dtw_cost(a, b, 1e-4)), hard, atol=1e-4 * np.log(3) * (n + m) + DTW_ATOL
+        )
 
 
 def test_soft_dtw_gradient_matches_finite_differences():

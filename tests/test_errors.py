@@ -80,30 +80,38 @@ def test_camera_with_non_finite_values_names_the_field(field, bad):
         make_camera(**{field: value})
 
 
-@pytest.mark.parametrize("bad_K", [
-    np.zeros((3, 3)),
-    np.diag([500.0, 0.0, 1.0]),  # fy = 0
-    np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 0]]),  # last row zero
-    np.array([[500.0, 0, 320], [1000.0, 0, 640], [0, 0, 1]]),  # rows 1 and 2 dependent
-])
+@pytest.mark.parametrize(
+    "bad_K",
+    [
+        np.zeros((3, 3)),
+        np.diag([500.0, 0.0, 1.0]),  # fy = 0
+        np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 0]]),  # last row zero
+        np.array([[500.0, 0, 320], [1000.0, 0, 640], [0, 0, 1]]),  # rows 1 and 2 dependent
+    ],
+)
 def test_singular_camera_matrix(bad_K):
     with raises(InputError, "Camera 'c'.K:", "expected an invertible camera matrix", "got [["):
         make_camera(K=bad_K)
 
 
-@pytest.mark.parametrize("bad_R", [
-    2 * np.eye(3),  # scaled
-    np.diag([1.0, 1.0, -1.0]),  # a reflection: orthonormal, det -1
-    np.array([[1.0, 0.5, 0], [0, 1, 0], [0, 0, 1]]),  # shear
-    np.zeros((3, 3)),
-])
+@pytest.mark.parametrize(
+    "bad_R",
+    [
+        2 * np.eye(3),  # scaled
+        np.diag([1.0, 1.0, -1.0]),  # a reflection: orthonormal, det -1
+        np.array([[1.0, 0.5, 0], [0, 1, 0], [0, 0, 1]]),  # shear
+        np.zeros((3, 3)),
+    ],
+)
 def test_non_rotation_R(bad_R):
     with raises(InputError, "Camera 'c'.R:", "expected a rotation matrix (orthonormal, det +1)", "got [["):
         make_camera(R=bad_R)
 
 
-@pytest.mark.parametrize("field, value, shape", [("K", np.eye(4), "(3, 3)"), ("R", np.eye(2), "(3, 3)"),
-                                                 ("t", np.zeros(4), "(3,)"), ("dist", np.zeros(4), "(5,)")])
+@pytest.mark.parametrize(
+    "field, value, shape",
+    [("K", np.eye(4), "(3, 3)"), ("R", np.eye(2), "(3, 3)"), ("t", np.zeros(4), "(3,)"), ("dist", np.zeros(4), "(5,)")],
+)
 def test_camera_array_of_the_wrong_shape(field, value, shape):
     with raises(InputError, f"Camera 'c'.{field}: expected shape {shape}, got {value.shape}"):
         make_camera(**{field: value})
@@ -162,7 +170,9 @@ def test_opencv_rig_with_a_camera_behind_the_capture_area(silhouettes_dir, tmp_p
     beyond = rig.centers[1] + 2.0 * (rig.centers[1] - rig.centers.mean(axis=0))
     behind = [c.name for c in rig.cameras if (c.R @ beyond + c.t)[2] <= 0]
     assert "cam2" in behind
-    with raises(InputError, "'cam2' (depth -", "in front of the camera, got it behind", f"{folder}/<camera>/config.xml") as info:
+    with raises(
+        InputError, "'cam2' (depth -", "in front of the camera, got it behind", f"{folder}/<camera>/config.xml"
+    ) as info:
         calib.load_opencv_rig(folder, image_size=INFOMCV_SIZE, capture_center=beyond)
     assert all((f"'{name}' (depth" in str(info.value)) == (name in behind) for name in rig.names), str(info.value)
 
@@ -177,9 +187,16 @@ def test_rig_with_mixed_image_sizes_names_the_cameras(tmp_path):
     path = calib.save_rig(camera.Rig((a, c)), tmp_path / "rig.yaml")
     text = path.read_text()
     second = line_of(text, "name: c")
-    path.write_text("\n".join(line.replace("width: 640", "width: 800") if n > second else line
-                              for n, line in enumerate(text.splitlines(), 1)) + "\n")
-    with raises(ParseError, f"{path}:{line_of(text, 'width', after=second)}:", "expected one image size", "800x480 for 'c'"):
+    path.write_text(
+        "\n".join(
+            line.replace("width: 640", "width: 800") if n > second else line
+            for n, line in enumerate(text.splitlines(), 1)
+        )
+        + "\n"
+    )
+    with raises(
+        ParseError, f"{path}:{line_of(text, 'width', after=second)}:", "expected one image size", "800x480 for 'c'"
+    ):
         calib.load_rig(path)
 
 
@@ -191,7 +208,9 @@ def test_rig_needs_cameras(unchecked):
 
 
 def _rig_file(tmp_path) -> tuple[Path, str]:
-    rig = camera.Rig((camera.look_at_camera((3, 0, 1), (0, 0, 1), name="a"), camera.look_at_camera((-3, 0, 1), (0, 0, 1), name="b")))
+    rig = camera.Rig(
+        (camera.look_at_camera((3, 0, 1), (0, 0, 1), name="a"), camera.look_at_camera((-3, 0, 1), (0, 0, 1), name="b"))
+    )
     path = calib.save_rig(rig, tmp_path / "rig.yaml")
     return path, path.read_text()
 
@@ -205,15 +224,22 @@ def _replace_in_camera(text: str, camera_name: str, old: str, new: str) -> tuple
     return "\n".join(lines) + "\n", line
 
 
-@pytest.mark.parametrize("old, new, fragments", [
-    ("t: [0.0", "t: [.nan", ["cameras[1]: Camera 'b'.t: expected finite values", "nan"]),
-    ("t: [", "t: [1.0, ", ["cameras[1]: Camera 'b'.t: expected shape (3,), got (4,)"]),
-    ("dist: [0.0", "dist: [.inf", ["cameras[1]: Camera 'b'.dist: expected finite values", "inf"]),
-    ("- [0.0, 0.0, 1.0]", "- [0.0, 0.0, 0.0]", ["cameras[1]: Camera 'b'.K: expected an invertible camera matrix"]),
-    ("width: 640", "width: .inf", ["cameras[1].width: expected a positive integer number of pixels, got inf"]),
-    ("height: 480", "height: 480.5", ["cameras[1].height: expected a positive integer number of pixels, got 480.5"]),
-    ("t: [", "t: [x, ", ["cameras[1].t: expected an array of numbers, got ['x'"]),
-])
+@pytest.mark.parametrize(
+    "old, new, fragments",
+    [
+        ("t: [0.0", "t: [.nan", ["cameras[1]: Camera 'b'.t: expected finite values", "nan"]),
+        ("t: [", "t: [1.0, ", ["cameras[1]: Camera 'b'.t: expected shape (3,), got (4,)"]),
+        ("dist: [0.0", "dist: [.inf", ["cameras[1]: Camera 'b'.dist: expected finite values", "inf"]),
+        ("- [0.0, 0.0, 1.0]", "- [0.0, 0.0, 0.0]", ["cameras[1]: Camera 'b'.K: expected an invertible camera matrix"]),
+        ("width: 640", "width: .inf", ["cameras[1].width: expected a positive integer number of pixels, got inf"]),
+        (
+            "height: 480",
+            "height: 480.5",
+            ["cameras[1].height: expected a positive integer number of pixels, got 480.5"],
+        ),
+        ("t: [", "t: [x, ", ["cameras[1].t: expected an array of numbers, got ['x'"]),
+    ],
+)
 def test_rig_yaml_values_name_file_line_and_key(tmp_path, old, new, fragments):
     path, text = _rig_file(tmp_path)
     broken, line = _replace_in_camera(text, "b", old, new)
@@ -266,27 +292,59 @@ def _calibration(silhouettes_dir, tmp_path) -> tuple[Path, str]:
 def test_opencv_xml_singular_matrix_and_non_rotation_name_the_node(silhouettes_dir, tmp_path):
     path, text = _calibration(silhouettes_dir, tmp_path)
     path.write_text(text.replace("4.90756439e+02 0. 3.34690674e+02", "0. 0. 3.34690674e+02"))
-    with raises(ParseError, f"{path}:{line_of(text, '<CameraMatrix')}: ", "Camera 'camX'.K: expected an invertible camera matrix"):
+    with raises(
+        ParseError,
+        f"{path}:{line_of(text, '<CameraMatrix')}: ",
+        "Camera 'camX'.K: expected an invertible camera matrix",
+    ):
         calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
     rotation = re.search(r"<Rotation.*?</Rotation>", text, re.S).group(0)
-    matrix = ("<Rotation type_id=\"opencv-matrix\">\n  <rows>3</rows>\n  <cols>3</cols>\n  <dt>d</dt>\n"
-              "  <data>1. 0. 0. 0. 1. 0. 0. 0. -1.</data></Rotation>")  # a reflection
+    matrix = (
+        '<Rotation type_id="opencv-matrix">\n  <rows>3</rows>\n  <cols>3</cols>\n  <dt>d</dt>\n'
+        "  <data>1. 0. 0. 0. 1. 0. 0. 0. -1.</data></Rotation>"
+    )  # a reflection
     path.write_text(text.replace(rotation, matrix))
     with raises(ParseError, f"{path}:{line_of(text, '<Rotation')}: ", "Camera 'camX'.R: expected a rotation matrix"):
         calib.load_opencv_camera(path, image_size=INFOMCV_SIZE)
 
 
-@pytest.mark.parametrize("old, new, node, fragments", [
-    ("2.8902691777857865e+02", "nan", "<Translation", ["<Translation>: expected finite numbers"]),
-    ("<rows>3</rows>\n  <cols>3</cols>", "<rows>-3</rows>\n  <cols>-3</cols>", "<CameraMatrix", ["expected positive <rows> and <cols>, got -3x-3"]),
-    ("<rows>3</rows>\n  <cols>3</cols>", "<rows>2</rows>\n  <cols>3</cols>", "<CameraMatrix", ["expected 2x3 = 6 numbers, got 9"]),
-    ("3.34690674e+02 0.", "3.34690674e+02 zero", "<CameraMatrix", ["<CameraMatrix>: expected numbers", "zero"]),
-    ("-1.3729877816020433e+00 4.9613357894194315e-01", "1e308 1e308", "<Rotation", ["<Rotation>: ", "expected a rotation vector of finite length"]),
-    ("</opencv_storage>", "<image_width>644.5</image_width><image_height>486</image_height></opencv_storage>", "<image_width",
-     ["<image_width>: expected an image size in pixels", "'644.5'"]),
-    ("</opencv_storage>", "<image_width>1e400</image_width><image_height>486</image_height></opencv_storage>", "<image_width",
-     ["<image_width>: expected an image size in pixels", "'1e400'"]),
-])
+@pytest.mark.parametrize(
+    "old, new, node, fragments",
+    [
+        ("2.8902691777857865e+02", "nan", "<Translation", ["<Translation>: expected finite numbers"]),
+        (
+            "<rows>3</rows>\n  <cols>3</cols>",
+            "<rows>-3</rows>\n  <cols>-3</cols>",
+            "<CameraMatrix",
+            ["expected positive <rows> and <cols>, got -3x-3"],
+        ),
+        (
+            "<rows>3</rows>\n  <cols>3</cols>",
+            "<rows>2</rows>\n  <cols>3</cols>",
+            "<CameraMatrix",
+            ["expected 2x3 = 6 numbers, got 9"],
+        ),
+        ("3.34690674e+02 0.", "3.34690674e+02 zero", "<CameraMatrix", ["<CameraMatrix>: expected numbers", "zero"]),
+        (
+            "-1.3729877816020433e+00 4.9613357894194315e-01",
+            "1e308 1e308",
+            "<Rotation",
+            ["<Rotation>: ", "expected a rotation vector of finite length"],
+        ),
+        (
+            "</opencv_storage>",
+            "<image_width>644.5</image_width><image_height>486</image_height></opencv_storage>",
+            "<image_width",
+            ["<image_width>: expected an image size in pixels", "'644.5'"],
+        ),
+        (
+            "</opencv_storage>",
+            "<image_width>1e400</image_width><image_height>486</image_height></opencv_storage>",
+            "<image_width",
+            ["<image_width>: expected an image size in pixels", "'1e400'"],
+        ),
+    ],
+)
 def test_opencv_xml_bad_nodes_name_file_and_line(silhouettes_dir, tmp_path, old, new, node, fragments):
     path, text = _calibration(silhouettes_dir, tmp_path)
     assert old in text
@@ -309,35 +367,42 @@ def test_opencv_xml_not_utf8_or_not_xml(silhouettes_dir, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # Grid specs
 
-@pytest.mark.parametrize("kwargs, field, expected", [
-    (dict(shape=(0, 96, 128)), "shape", "three positive integers"),
-    (dict(shape=(96, -96, 128)), "shape", "three positive integers"),
-    (dict(voxel_size=0.0), "voxel_size", "a positive finite number of metres"),
-    (dict(voxel_size=-0.015), "voxel_size", "a positive finite number of metres"),
-    (dict(voxel_size=float("nan")), "voxel_size", "a positive finite number of metres"),
-    (dict(voxel_size=float("inf")), "voxel_size", "a positive finite number of metres"),
-    (dict(origin=(0.0, 0.0, float("inf"))), "origin", "three finite numbers of metres"),
-])
+
+@pytest.mark.parametrize(
+    "kwargs, field, expected",
+    [
+        (dict(shape=(0, 96, 128)), "shape", "three positive integers"),
+        (dict(shape=(96, -96, 128)), "shape", "three positive integers"),
+        (dict(voxel_size=0.0), "voxel_size", "a positive finite number of metres"),
+        (dict(voxel_size=-0.015), "voxel_size", "a positive finite number of metres"),
+        (dict(voxel_size=float("nan")), "voxel_size", "a positive finite number of metres"),
+        (dict(voxel_size=float("inf")), "voxel_size", "a positive finite number of metres"),
+        (dict(origin=(0.0, 0.0, float("inf"))), "origin", "three finite numbers of metres"),
+    ],
+)
 def test_grid_spec_non_positive_or_non_finite(kwargs, field, expected):
     (value,) = kwargs.values()
     with raises(InputError, f"GridSpec.{field}: expected {expected}, got {value!r}"):
         grid.GridSpec(**kwargs)
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(shape=(96, 96)), "shape"),
-    (dict(shape=(96, 96, 128, 1)), "shape"),
-    (dict(shape=(96.5, 96, 128)), "shape"),
-    (dict(shape=(96, 96, None)), "shape"),
-    (dict(shape="96x96x128"), "shape"),
-    (dict(shape=96), "shape"),
-    (dict(shape=(True, 96, 128)), "shape"),
-    (dict(voxel_size="0.015"), "voxel_size"),
-    (dict(voxel_size=True), "voxel_size"),
-    (dict(origin=(0.0, 0.0)), "origin"),
-    (dict(origin="abc"), "origin"),
-    (dict(origin=0.0), "origin"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(shape=(96, 96)), "shape"),
+        (dict(shape=(96, 96, 128, 1)), "shape"),
+        (dict(shape=(96.5, 96, 128)), "shape"),
+        (dict(shape=(96, 96, None)), "shape"),
+        (dict(shape="96x96x128"), "shape"),
+        (dict(shape=96), "shape"),
+        (dict(shape=(True, 96, 128)), "shape"),
+        (dict(voxel_size="0.015"), "voxel_size"),
+        (dict(voxel_size=True), "voxel_size"),
+        (dict(origin=(0.0, 0.0)), "origin"),
+        (dict(origin="abc"), "origin"),
+        (dict(origin=0.0), "origin"),
+    ],
+)
 def test_grid_spec_wrong_shapes_and_types(unchecked, kwargs, field):
     (value,) = kwargs.values()
     with raises(InputError, f"GridSpec.{field}: expected", f"got {value!r}"):
@@ -440,13 +505,24 @@ THIGH_BEGIN = line_of(ASF, "begin", after=line_of(ASF, ":bonedata"))
 SHIN_BEGIN = line_of(ASF, "begin", after=line_of(ASF, "name thigh"))
 
 
-@pytest.mark.parametrize("cut_after, line, fragment", [
-    (line_of(ASF, "name shin"), _eof_line(_cut_lines(ASF, line_of(ASF, "name shin"))), f"bone block opened at line {SHIN_BEGIN} has no 'end'"),
-    (line_of(ASF, ":hierarchy") - 1, THIGH_BEGIN, "bone 'thigh' has no parent in :hierarchy"),
-    (line_of(ASF, ":bonedata"), _eof_line(_cut_lines(ASF, line_of(ASF, ":bonedata"))), "expected bone blocks ('begin' ... 'end') in :bonedata, got none"),
-    (line_of(ASF, "order") - 1, None, "missing section ':bonedata'"),
-    (0, None, "missing section ':root'"),
-])
+@pytest.mark.parametrize(
+    "cut_after, line, fragment",
+    [
+        (
+            line_of(ASF, "name shin"),
+            _eof_line(_cut_lines(ASF, line_of(ASF, "name shin"))),
+            f"bone block opened at line {SHIN_BEGIN} has no 'end'",
+        ),
+        (line_of(ASF, ":hierarchy") - 1, THIGH_BEGIN, "bone 'thigh' has no parent in :hierarchy"),
+        (
+            line_of(ASF, ":bonedata"),
+            _eof_line(_cut_lines(ASF, line_of(ASF, ":bonedata"))),
+            "expected bone blocks ('begin' ... 'end') in :bonedata, got none",
+        ),
+        (line_of(ASF, "order") - 1, None, "missing section ':bonedata'"),
+        (0, None, "missing section ':root'"),
+    ],
+)
 def test_truncated_asf(tmp_path, cut_after, line, fragment):
     path = _write(tmp_path / "cut.asf", _cut_lines(ASF, cut_after))
     with raises(ParseError, f"{path}:{line}: " if line is not None else f"{path}: ", fragment):
@@ -463,30 +539,48 @@ def _shin(old: str, new: str) -> str:
 MARK = "  # <<"  # a comment the readers ignore, marking the line the error must name
 
 
-@pytest.mark.parametrize("broken, fragment", [
-    (ASF.replace("name shin", "name thigh" + MARK), f"bone name: expected a unique name, got 'thigh', already the bone block opened at line {THIGH_BEGIN}"),
-    (ASF.replace("name shin", "name root" + MARK), "bone name: expected a unique name, got 'root'"),
-    (_shin("dof rx\n", "dof rx rx" + MARK + "\n"), "bone dof: expected distinct rotations among rx ry rz"),
-    (_shin("dof rx\n", "dof rx tx" + MARK + "\n"), "translation and length dofs are not supported"),
-    (_shin("dof rx\n    limits (-10.0 170.0)", "dof rx" + MARK + "\n    limits (-10.0 170.0) (0 1)"), "bone 'shin': 2 limits for 1 dofs"),
-    (_shin("limits (-10.0 170.0)", "limits (-10.0 170.0" + MARK), "limits: expected '(min max)' pairs"),
-    (_shin("direction 0 -1 0", "direction 0 0 0" + MARK), "bone 'shin': direction is the zero vector"),
-    (_shin("direction 0 -1 0", "direction 0 -1" + MARK), "bone direction: expected 3 numbers, got 2"),
-    (_shin("length 10", "length ten" + MARK), "bone length: expected 1 numbers, got 'ten'"),
-    (_shin("length 10", "length -10" + MARK), "bone 'shin': expected a length >= 0, got -10"),
-    (_shin("length 10", "length 1e999" + MARK), "bone length: expected finite numbers, got '1e999'"),
-    (_shin("axis 0 0 0 XYZ", "axis 0 0 0 XXZ" + MARK), "bone axis: expected three angles and an order like XYZ"),
-    (ASF.replace("  end\n  begin", "  begin" + MARK, 1), f"'begin' inside the bone block opened at line {THIGH_BEGIN} (missing 'end')"),
-    (ASF.replace("  end\n:hierarchy", ":hierarchy" + MARK), f"bone block opened at line {SHIN_BEGIN} has no 'end' before :hierarchy"),
-    (ASF.replace("    thigh shin", "    thigh calf" + MARK), "hierarchy: child 'calf' is not a bone of :bonedata"),
-    (ASF.replace("    thigh shin", "    shin thigh" + MARK), "hierarchy: bone 'thigh' already has parent 'root'"),
-    (ASF.replace("    thigh shin", "    calf shin" + MARK), "hierarchy: parent 'calf' is not a bone of :bonedata"),
-    (ASF.replace("   order TX TY TZ RX RY RZ", "   order TX TY TZ RX RY RW" + MARK), "root order: expected distinct channels among TX TY TZ RX RY RZ"),
-    (ASF.replace("   axis XYZ", "   axis XYW" + MARK), "root axis: expected an order like XYZ, got 'XYW'"),
-    (ASF.replace("   position 0 0 0", "   position 0 0 nan" + MARK), "root position: expected finite numbers"),
-    (ASF.replace("  length 1.0", "  length 0" + MARK, 1), "units length: expected a positive number, got 0"),
-    (ASF.replace("  angle deg", "  angle grad" + MARK), "units angle: expected 'deg' or 'rad', got 'grad'"),
-])
+@pytest.mark.parametrize(
+    "broken, fragment",
+    [
+        (
+            ASF.replace("name shin", "name thigh" + MARK),
+            f"bone name: expected a unique name, got 'thigh', already the bone block opened at line {THIGH_BEGIN}",
+        ),
+        (ASF.replace("name shin", "name root" + MARK), "bone name: expected a unique name, got 'root'"),
+        (_shin("dof rx\n", "dof rx rx" + MARK + "\n"), "bone dof: expected distinct rotations among rx ry rz"),
+        (_shin("dof rx\n", "dof rx tx" + MARK + "\n"), "translation and length dofs are not supported"),
+        (
+            _shin("dof rx\n    limits (-10.0 170.0)", "dof rx" + MARK + "\n    limits (-10.0 170.0) (0 1)"),
+            "bone 'shin': 2 limits for 1 dofs",
+        ),
+        (_shin("limits (-10.0 170.0)", "limits (-10.0 170.0" + MARK), "limits: expected '(min max)' pairs"),
+        (_shin("direction 0 -1 0", "direction 0 0 0" + MARK), "bone 'shin': direction is the zero vector"),
+        (_shin("direction 0 -1 0", "direction 0 -1" + MARK), "bone direction: expected 3 numbers, got 2"),
+        (_shin("length 10", "length ten" + MARK), "bone length: expected 1 numbers, got 'ten'"),
+        (_shin("length 10", "length -10" + MARK), "bone 'shin': expected a length >= 0, got -10"),
+        (_shin("length 10", "length 1e999" + MARK), "bone length: expected finite numbers, got '1e999'"),
+        (_shin("axis 0 0 0 XYZ", "axis 0 0 0 XXZ" + MARK), "bone axis: expected three angles and an order like XYZ"),
+        (
+            ASF.replace("  end\n  begin", "  begin" + MARK, 1),
+            f"'begin' inside the bone block opened at line {THIGH_BEGIN} (missing 'end')",
+        ),
+        (
+            ASF.replace("  end\n:hierarchy", ":hierarchy" + MARK),
+            f"bone block opened at line {SHIN_BEGIN} has no 'end' before :hierarchy",
+        ),
+        (ASF.replace("    thigh shin", "    thigh calf" + MARK), "hierarchy: child 'calf' is not a bone of :bonedata"),
+        (ASF.replace("    thigh shin", "    shin thigh" + MARK), "hierarchy: bone 'thigh' already has parent 'root'"),
+        (ASF.replace("    thigh shin", "    calf shin" + MARK), "hierarchy: parent 'calf' is not a bone of :bonedata"),
+        (
+            ASF.replace("   order TX TY TZ RX RY RZ", "   order TX TY TZ RX RY RW" + MARK),
+            "root order: expected distinct channels among TX TY TZ RX RY RZ",
+        ),
+        (ASF.replace("   axis XYZ", "   axis XYW" + MARK), "root axis: expected an order like XYZ, got 'XYW'"),
+        (ASF.replace("   position 0 0 0", "   position 0 0 nan" + MARK), "root position: expected finite numbers"),
+        (ASF.replace("  length 1.0", "  length 0" + MARK, 1), "units length: expected a positive number, got 0"),
+        (ASF.replace("  angle deg", "  angle grad" + MARK), "units angle: expected 'deg' or 'rad', got 'grad'"),
+    ],
+)
 def test_inconsistent_asf(tmp_path, broken, fragment):
     path = _write(tmp_path / "bad.asf", broken)
     with raises(ParseError, f"{path}:{line_of(broken, MARK)}: ", fragment):
@@ -504,21 +598,24 @@ def test_inconsistent_asf_without_a_line(tmp_path):
 
 
 # AMC's lines: 3 = frame 1, 7 = frame 2 (8 root, 9 thigh, 10 shin), 11 = frame 3.
-@pytest.mark.parametrize("broken, line, fragment", [
-    (_cut_lines(AMC, 9), 7, "truncated file? frame 2 lacks bone(s) shin"),
-    (AMC[: AMC.index("thigh 11") + 8], 9, "bone 'thigh': expected 3 values (rx ry rz), got 1"),
-    (AMC.replace("\n3\n", "\n4\n"), 11, "frame number 4 follows frame 2 (expected 3)"),
-    (AMC.replace("thigh 11 0 0", "calf 11 0 0"), 9, "bone 'calf' is not in the skeleton"),
-    (AMC.replace("shin 21", "shin 21 0"), 10, "bone 'shin': expected 1 values (rx), got 2"),
-    (AMC.replace("shin 21", "thigh 1 2 3"), 10, "bone 'thigh' appears twice in frame 2"),
-    (AMC.replace("shin 21", "shin nan"), 10, "bone 'shin': expected finite numbers, got 'nan'"),
-    (AMC.replace("shin 21", "shin 1e999"), 10, "bone 'shin': expected finite numbers, got '1e999'"),
-    (AMC.replace("shin 21", "shin twenty"), 10, "bone 'shin': expected finite numbers, got 'twenty'"),
-    (AMC.replace("\n1\n", "\n²\n"), 3, "expected a frame number, got '²'"),  # isdigit() but not int()
-    (AMC.replace("\n1\n", "\n" + "9" * 30 + "\n"), 3, "frame number: expected at most 18 digits"),
-    (AMC.replace(":DEGREES\n", ""), 2, "missing ':DEGREES' (or ':RADIANS') header before the first frame"),
-    (AMC.replace("1\nroot", "root", 1), 3, "expected a frame number, got 'root 0 30 0 0 0 0'"),
-])
+@pytest.mark.parametrize(
+    "broken, line, fragment",
+    [
+        (_cut_lines(AMC, 9), 7, "truncated file? frame 2 lacks bone(s) shin"),
+        (AMC[: AMC.index("thigh 11") + 8], 9, "bone 'thigh': expected 3 values (rx ry rz), got 1"),
+        (AMC.replace("\n3\n", "\n4\n"), 11, "frame number 4 follows frame 2 (expected 3)"),
+        (AMC.replace("thigh 11 0 0", "calf 11 0 0"), 9, "bone 'calf' is not in the skeleton"),
+        (AMC.replace("shin 21", "shin 21 0"), 10, "bone 'shin': expected 1 values (rx), got 2"),
+        (AMC.replace("shin 21", "thigh 1 2 3"), 10, "bone 'thigh' appears twice in frame 2"),
+        (AMC.replace("shin 21", "shin nan"), 10, "bone 'shin': expected finite numbers, got 'nan'"),
+        (AMC.replace("shin 21", "shin 1e999"), 10, "bone 'shin': expected finite numbers, got '1e999'"),
+        (AMC.replace("shin 21", "shin twenty"), 10, "bone 'shin': expected finite numbers, got 'twenty'"),
+        (AMC.replace("\n1\n", "\n²\n"), 3, "expected a frame number, got '²'"),  # isdigit() but not int()
+        (AMC.replace("\n1\n", "\n" + "9" * 30 + "\n"), 3, "frame number: expected at most 18 digits"),
+        (AMC.replace(":DEGREES\n", ""), 2, "missing ':DEGREES' (or ':RADIANS') header before the first frame"),
+        (AMC.replace("1\nroot", "root", 1), 3, "expected a frame number, got 'root 0 30 0 0 0 0'"),
+    ],
+)
 def test_truncated_or_inconsistent_amc(tmp_path, skeleton, broken, line, fragment):
     path = _write(tmp_path / "bad.amc", broken)
     with raises(ParseError, f"{path}:{line}: ", fragment):
@@ -541,31 +638,50 @@ BVH = (Path(__file__).parent / "data" / "two_bone.bvh").read_text()  # the one o
 
 def _deep_bvh(depth: int) -> str:
     joints = "".join(f"JOINT j{k}\n{{\nOFFSET 0 1 0\n" for k in range(depth))
-    return ("HIERARCHY\nROOT hips\n{\nOFFSET 0 0 0\nCHANNELS 1 Xposition\n" + joints + "}\n" * depth
-            + "}\nMOTION\nFrames: 1\nFrame Time: 0.1\n0\n")
+    return (
+        "HIERARCHY\nROOT hips\n{\nOFFSET 0 0 0\nCHANNELS 1 Xposition\n"
+        + joints
+        + "}\n" * depth
+        + "}\nMOTION\nFrames: 1\nFrame Time: 0.1\n0\n"
+    )
 
 
 # BVH's lines: 2 ROOT, 6 JOINT knee, 8 its OFFSET, 9 its CHANNELS, 10 End Site, 17 Frames, 18 Frame
 # Time, 19-21 the frames.
-@pytest.mark.parametrize("broken, line, fragment", [
-    (_cut_lines(BVH, 10), 11, "unexpected end of file, expected '{'"),
-    (_cut_lines(BVH, 18), 18, "'Frames: 3' but 0 frame lines"),
-    (_cut_lines(BVH, 20), 20, "'Frames: 3' but 2 frame lines"),
-    (BVH[: BVH.index("10 100 0 90") + 8], 21, "frame line: expected 9 values, got 3"),
-    (BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 nan 0"), 21, "frame line: expected finite numbers"),
-    (BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 1e999 0"), 21, "frame line: expected finite numbers"),
-    (BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 x 0"), 21, "frame line: expected numbers, got '10 100 0 90 0 0 0 x 0'"),
-    (BVH.replace("JOINT knee", "JOINT hips"), 6, "joint name 'hips': expected unique joint names, got it again (first at line 2)"),
-    (BVH.replace("CHANNELS 3", "CHANNELS ³"), 9, "CHANNELS: expected a count, got '³'"),
-    (BVH.replace("Frames: 3", "Frames: ³"), 17, "Frames: expected a frame count, got '³'"),
-    (BVH.replace("Frame Time: 0.0083333", "Frame Time: -1"), 18, "Frame Time: expected > 0 s"),
-    (BVH.replace("Frame Time: 0.0083333", "Frame Time: nan"), 18, "Frame Time: expected finite numbers"),
-    (BVH.replace("OFFSET 0 -10 0\n    CHANNELS", "OFFSET 0 -1x 0\n    CHANNELS"), 8, "OFFSET: expected 3 numbers"),
-    (BVH.replace("Yrotation\n    End", "Wrotation\n    End"), 9, "CHANNELS: expected names among"),
-    (BVH.replace("    End Site", "    End Sight"), 10, "expected 'Site', got 'Sight'"),
-    # joint j200 (line 6 + 3 * 200) is 201 levels deep
-    (_deep_bvh(mocap.MAX_BVH_DEPTH + 5), 6 + 3 * mocap.MAX_BVH_DEPTH, f"expected a hierarchy at most {mocap.MAX_BVH_DEPTH} joints deep"),
-])
+@pytest.mark.parametrize(
+    "broken, line, fragment",
+    [
+        (_cut_lines(BVH, 10), 11, "unexpected end of file, expected '{'"),
+        (_cut_lines(BVH, 18), 18, "'Frames: 3' but 0 frame lines"),
+        (_cut_lines(BVH, 20), 20, "'Frames: 3' but 2 frame lines"),
+        (BVH[: BVH.index("10 100 0 90") + 8], 21, "frame line: expected 9 values, got 3"),
+        (BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 nan 0"), 21, "frame line: expected finite numbers"),
+        (BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 1e999 0"), 21, "frame line: expected finite numbers"),
+        (
+            BVH.replace("10 100 0 90 0 0 0 0 0", "10 100 0 90 0 0 0 x 0"),
+            21,
+            "frame line: expected numbers, got '10 100 0 90 0 0 0 x 0'",
+        ),
+        (
+            BVH.replace("JOINT knee", "JOINT hips"),
+            6,
+            "joint name 'hips': expected unique joint names, got it again (first at line 2)",
+        ),
+        (BVH.replace("CHANNELS 3", "CHANNELS ³"), 9, "CHANNELS: expected a count, got '³'"),
+        (BVH.replace("Frames: 3", "Frames: ³"), 17, "Frames: expected a frame count, got '³'"),
+        (BVH.replace("Frame Time: 0.0083333", "Frame Time: -1"), 18, "Frame Time: expected > 0 s"),
+        (BVH.replace("Frame Time: 0.0083333", "Frame Time: nan"), 18, "Frame Time: expected finite numbers"),
+        (BVH.replace("OFFSET 0 -10 0\n    CHANNELS", "OFFSET 0 -1x 0\n    CHANNELS"), 8, "OFFSET: expected 3 numbers"),
+        (BVH.replace("Yrotation\n    End", "Wrotation\n    End"), 9, "CHANNELS: expected names among"),
+        (BVH.replace("    End Site", "    End Sight"), 10, "expected 'Site', got 'Sight'"),
+        # joint j200 (line 6 + 3 * 200) is 201 levels deep
+        (
+            _deep_bvh(mocap.MAX_BVH_DEPTH + 5),
+            6 + 3 * mocap.MAX_BVH_DEPTH,
+            f"expected a hierarchy at most {mocap.MAX_BVH_DEPTH} joints deep",
+        ),
+    ],
+)
 def test_truncated_or_inconsistent_bvh(tmp_path, broken, line, fragment):
     path = _write(tmp_path / "bad.bvh", broken)
     with raises(ParseError, f"{path}:{line}: ", fragment):
@@ -634,8 +750,12 @@ def test_cmu_amc_for_the_wrong_skeleton(cmu_dir, tmp_path):
 @pytest.fixture
 def mask_setup(tmp_path):
     """A 2-camera rig YAML (8 x 6 images) and a folder of one all-foreground mask per camera."""
-    rig = camera.Rig(tuple(camera.look_at_camera(c, (0, 0, 1), width=8, height=6, name=n)
-                           for n, c in (("a", (3, 0, 1)), ("b", (-3, 0, 1)))))
+    rig = camera.Rig(
+        tuple(
+            camera.look_at_camera(c, (0, 0, 1), width=8, height=6, name=n)
+            for n, c in (("a", (3, 0, 1)), ("b", (-3, 0, 1)))
+        )
+    )
     rig_path = calib.save_rig(rig, tmp_path / "rig.yaml")
     folder = tmp_path / "masks"
     for name in rig.names:
@@ -707,29 +827,36 @@ def _config(tmp_path, text, name="c.yaml") -> Path:
     return path
 
 
-@pytest.mark.parametrize("text, key, line, fragment", [
-    ("name: x\nnmae: y\n", "nmae", 2, "unknown key (known: carve, chest, data"),
-    ("data:\n  source: cmu\n  sequnces: [13_29]\n", "data.sequnces", 3, "unknown key (known: builtin_seconds"),
-    ("grid:\n  voxel_size: fifteen\n", "grid.voxel_size", 2, "expected a number, got 'fifteen'"),
-    ("data:\n  frame_step: 1.5\n", "data.frame_step", 2, "expected an integer, got 1.5"),
-    ("grid:\n  shape: [96, 96]\n", "grid.shape", 2, "expected a list of 3 values, got 2"),
-    ("grid:\n  shape: [96, x, 128]\n", "grid.shape[1]", 2, "expected an integer, got 'x'"),
-    ("data:\n  source: disk\n", "data.source", 2, "expected one of ['builtin', 'cmu'], got 'disk'"),
-    ("data: 5\n", "data", 1, "expected a mapping for DataConfig, got int"),
-    ("report_timing: yes please\n", "report_timing", 1, "expected true or false"),
-    ("data:\n  sequences: 13_29\n", "data.sequences", 2, "expected a list, got '13_29'"),
-    ("grid:\n  voxel_size: -0.015\n", "grid.voxel_size", 2, "expected a positive number of metres, got -0.015"),
-    ("grid:\n  voxel_size: .nan\n", "grid.voxel_size", 2, "expected a positive number of metres, got nan"),
-    ("grid:\n  shape: [96, 0, 128]\n", "grid.shape", 2, "expected three positive voxel counts"),
-    ("grid:\n  fallback_shape: [128, 64, 144]\n", "grid.fallback_shape", 2,
-     "expected three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape "
-     "alone, got (128, 64, 144)"),
-    ("rig:\n  n_cameras: 0\n", "rig.n_cameras", 2, "expected an integer >= 1, got 0"),
-    ("rig:\n  fov_deg: 200\n", "rig.fov_deg", 2, "expected a field of view in (0, 180) degrees"),
-    ("data:\n  frame_step: 0\n", "data.frame_step", 2, "expected an integer >= 1, got 0"),
-    ("noise:\n  hole_rate: -1\n", "noise.hole_rate", 2, "expected a rate >= 0"),
-    ("workers: 0\n", "workers", 1, "expected a number of worker processes >= 1"),
-])
+@pytest.mark.parametrize(
+    "text, key, line, fragment",
+    [
+        ("name: x\nnmae: y\n", "nmae", 2, "unknown key (known: carve, chest, data"),
+        ("data:\n  source: cmu\n  sequnces: [13_29]\n", "data.sequnces", 3, "unknown key (known: builtin_seconds"),
+        ("grid:\n  voxel_size: fifteen\n", "grid.voxel_size", 2, "expected a number, got 'fifteen'"),
+        ("data:\n  frame_step: 1.5\n", "data.frame_step", 2, "expected an integer, got 1.5"),
+        ("grid:\n  shape: [96, 96]\n", "grid.shape", 2, "expected a list of 3 values, got 2"),
+        ("grid:\n  shape: [96, x, 128]\n", "grid.shape[1]", 2, "expected an integer, got 'x'"),
+        ("data:\n  source: disk\n", "data.source", 2, "expected one of ['builtin', 'cmu'], got 'disk'"),
+        ("data: 5\n", "data", 1, "expected a mapping for DataConfig, got int"),
+        ("report_timing: yes please\n", "report_timing", 1, "expected true or false"),
+        ("data:\n  sequences: 13_29\n", "data.sequences", 2, "expected a list, got '13_29'"),
+        ("grid:\n  voxel_size: -0.015\n", "grid.voxel_size", 2, "expected a positive number of metres, got -0.015"),
+        ("grid:\n  voxel_size: .nan\n", "grid.voxel_size", 2, "expected a positive number of metres, got nan"),
+        ("grid:\n  shape: [96, 0, 128]\n", "grid.shape", 2, "expected three positive voxel counts"),
+        (
+            "grid:\n  fallback_shape: [128, 64, 144]\n",
+            "grid.fallback_shape",
+            2,
+            "expected three voxel counts at least those of grid.shape (a larger grid), or null to carve on grid.shape "
+            "alone, got (128, 64, 144)",
+        ),
+        ("rig:\n  n_cameras: 0\n", "rig.n_cameras", 2, "expected an integer >= 1, got 0"),
+        ("rig:\n  fov_deg: 200\n", "rig.fov_deg", 2, "expected a field of view in (0, 180) degrees"),
+        ("data:\n  frame_step: 0\n", "data.frame_step", 2, "expected an integer >= 1, got 0"),
+        ("noise:\n  hole_rate: -1\n", "noise.hole_rate", 2, "expected a rate >= 0"),
+        ("workers: 0\n", "workers", 1, "expected a number of worker processes >= 1"),
+    ],
+)
 def test_config_errors_name_file_line_and_key(tmp_path, text, key, line, fragment):
     path = _config(tmp_path, text)
     with raises(ConfigError, f"{path}:{line}: key '{key}': {fragment}") as info:
@@ -739,8 +866,11 @@ def test_config_errors_name_file_line_and_key(tmp_path, text, key, line, fragmen
 
 def test_a_grid_as_large_as_the_default_fallback_asks_for_a_larger_fallback_or_none(tmp_path):
     path = _config(tmp_path, "grid:\n  shape: [128, 128, 144]\n")
-    with raises(ConfigError, f"{path}: key 'grid.fallback_shape': expected three voxel counts at least those of "
-                             "grid.shape (a larger grid), or null to carve on grid.shape alone, got (128, 128, 144)"):
+    with raises(
+        ConfigError,
+        f"{path}: key 'grid.fallback_shape': expected three voxel counts at least those of "
+        "grid.shape (a larger grid), or null to carve on grid.shape alone, got (128, 128, 144)",
+    ):
         config.load_config(path)
     assert config.load_config(path, ["grid.fallback_shape=null"]).grid.fallback_shape is None
     assert config.load_config(path, ["grid.fallback_shape=[160, 160, 160]"]).grid.fallback_shape == (160, 160, 160)
@@ -800,13 +930,16 @@ def test_config_missing_unreadable_and_invalid_files(tmp_path):
 # The errors themselves
 
 
-@pytest.mark.parametrize("error", [
-    ParseError("a/b.amc", "bone 'x': expected 3 values", 12),
-    ParseError("a/b.amc", "no frames after the header"),
-    ConfigError("unknown key", key="grid.sise", path="c.yaml", line=3),
-    ConfigError("folder not found", key="data.cmu_dir"),
-    InputError("GridSpec.shape: expected three positive integers, got (0, 1, 1)"),
-])
+@pytest.mark.parametrize(
+    "error",
+    [
+        ParseError("a/b.amc", "bone 'x': expected 3 values", 12),
+        ParseError("a/b.amc", "no frames after the header"),
+        ConfigError("unknown key", key="grid.sise", path="c.yaml", line=3),
+        ConfigError("folder not found", key="data.cmu_dir"),
+        InputError("GridSpec.shape: expected three positive integers, got (0, 1, 1)"),
+    ],
+)
 def test_errors_survive_pickling(error):
     # batch runs send a worker's error to the parent process by pickling it
     import pickle

@@ -11,8 +11,8 @@ HAND_R = JOINTS.index("HandR")
 
 def test_summarize_counts_limb_errors_and_failures():
     errors = np.full((4, len(JOINTS)), 20.0)
-    errors[1, HAND_R] = 150.0          # a hand error
-    errors[2, :] = np.nan               # a failed frame
+    errors[1, HAND_R] = 150.0  # a hand error
+    errors[2, :] = np.nan  # a failed frame
     ok = np.array([True, True, False, True])
     block = evaluate.summarize(errors, ok, ["ok", "ok", "empty", "ok"])
     assert block["frames"] == 4 and block["evaluated"] == 3 and block["failed"] == 1
@@ -47,7 +47,9 @@ def test_joints_within_curve_counts_joint_estimates():
     curve = evaluate.joints_within_curve(errors, ok, [5, 10, 50, 100])
     assert curve.tolist() == [0.0, 14 / 45, 28 / 45, 29 / 45]
     # The paper's reading is the mean over joints of each joint's share of frames.
-    per_joint = [np.mean(np.where(ok, np.nan_to_num(errors[:, j], nan=np.inf), np.inf) <= 50) for j in range(len(JOINTS))]
+    per_joint = [
+        np.mean(np.where(ok, np.nan_to_num(errors[:, j], nan=np.inf), np.inf) <= 50) for j in range(len(JOINTS))
+    ]
     assert curve[2] == pytest.approx(np.mean(per_joint), rel=1e-12)
     assert evaluate.joints_within_curve(np.zeros((0, len(JOINTS))), np.zeros(0, bool), [50]).tolist() == [0.0]
 
@@ -84,7 +86,10 @@ def test_table1_average_of_a_subset_is_set_beside_the_paper_s_same_sequences():
     assert average["paper_HandL_pct"] == pytest.approx(100 * 47 / 875)
     assert average["covers"] == ["02_01", "16_11"]
     md = evaluate.table1_markdown(metrics)
-    assert "| Average (2 of 10 Table 1 sequences) | 40 | 875 | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 4 (10.0%) | 10 (1.1%)" in md
+    assert (
+        "| Average (2 of 10 Table 1 sequences) | 40 | 875 | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 0 (0.0%) | 4 (10.0%) | 10 (1.1%)"
+        in md
+    )
     assert "19856" not in md
 
 
@@ -92,8 +97,10 @@ def test_table1_average_of_all_ten_sequences_is_the_paper_s_average():
     metrics = _metrics({name: (2, 0) for name in evaluate.PAPER_SEQUENCES})
     average = evaluate.table1_rows(metrics)[-1]
     assert average["sequence"] == "Average" and average["frames"] == 20
-    assert (average["paper_frames"], *(average[f"paper_{j}"] for j in ("FootR", "FootL", "HandR", "HandL"))) == \
-        evaluate.PAPER_TABLE1["Average"]
+    assert (
+        average["paper_frames"],
+        *(average[f"paper_{j}"] for j in ("FootR", "FootL", "HandR", "HandL")),
+    ) == evaluate.PAPER_TABLE1["Average"]
 
 
 def test_table1_without_table1_sequences_has_no_paper_column():

@@ -44,9 +44,15 @@ PLAIN = fit.FitParams(girdle_prior_weight=0.0)
 TIGHT = fit.FitParams(girdle_prior_weight=0.0, rtol=1e-6, atol=1e-7)
 
 _ADULT_LEFT = {  # metres, z up, subject facing -y; left side is +x
-    "Head": (0.0, 0.0, 1.75), "Neck": (0.0, 0.0, 1.50), "Pelvis": (0.0, 0.0, 1.00),
-    "ShoulderL": (0.18, 0.0, 1.47), "ElbowL": (0.22, 0.0, 1.18), "HandL": (0.25, 0.0, 0.92),
-    "HipL": (0.10, 0.0, 0.95), "KneeL": (0.10, 0.02, 0.52), "FootL": (0.10, 0.0, 0.08),
+    "Head": (0.0, 0.0, 1.75),
+    "Neck": (0.0, 0.0, 1.50),
+    "Pelvis": (0.0, 0.0, 1.00),
+    "ShoulderL": (0.18, 0.0, 1.47),
+    "ElbowL": (0.22, 0.0, 1.18),
+    "HandL": (0.25, 0.0, 0.92),
+    "HipL": (0.10, 0.0, 0.95),
+    "KneeL": (0.10, 0.02, 0.52),
+    "FootL": (0.10, 0.0, 0.08),
 }
 
 
@@ -157,8 +163,12 @@ def test_initialisation_from_labels(frames):
     for pose, sg, init in frames:
         np.testing.assert_allclose(bone_lengths_of(init), TEMPLATE.bone_lengths, atol=1e-5)
         assert joint_errors(init[JOINT_INDEX["Pelvis"]], pose[JOINT_INDEX["Pelvis"]]) < 1e-5
-        for root, mid, end in (("ShoulderL", "ElbowL", "HandL"), ("ShoulderR", "ElbowR", "HandR"),
-                               ("HipL", "KneeL", "FootL"), ("HipR", "KneeR", "FootR")):
+        for root, mid, end in (
+            ("ShoulderL", "ElbowL", "HandL"),
+            ("ShoulderR", "ElbowR", "HandR"),
+            ("HipL", "KneeL", "FootL"),
+            ("HipR", "KneeR", "FootR"),
+        ):
             # Two-bone IK: the end joint is on its label when the label is within reach of the
             # initial root joint, else it points at it at full stretch.
             r, m, e = (JOINT_INDEX[j] for j in (root, mid, end))
@@ -317,6 +327,7 @@ def test_gradients_through_the_solve_match_finite_differences(frames):
     positions0 = sg.graph.positions
     g_len, g_pos = jax.grad(loss, argnums=(0, 1))(lengths0, positions0)
     assert np.all(np.isfinite(g_len)) and np.all(np.isfinite(g_pos))
+
     def central(f):
         return float(np.median([(f(h) - f(-h)) / (2 * h) for h in FD_STEPS]))
 
@@ -394,13 +405,15 @@ def _merged_arms_graph(pose, step=0.03, trunk_radius=0.05):
     nodes = {"Head": 0, "Neck": chain(0, pose[J["Head"]], pose[J["Neck"]])}
     nodes["Pelvis"] = chain(nodes["Neck"], pose[J["Neck"]], pose[J["Pelvis"]])
     for s in "LR":
-        knee = chain(chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hip" + s]]), pose[J["Hip" + s]], pose[J["Knee" + s]])
+        knee = chain(
+            chain(nodes["Pelvis"], pose[J["Pelvis"]], pose[J["Hip" + s]]), pose[J["Hip" + s]], pose[J["Knee" + s]]
+        )
         nodes["Foot" + s] = chain(knee, pose[J["Knee" + s]], pose[J["Foot" + s]])
         trunk = np.arange(nodes["Pelvis"] + 1)  # the head-to-pelvis chain comes first
         near = trunk[np.argmin(np.linalg.norm(np.array(pos)[trunk] - pose[J["Hand" + s]], axis=1))]
         nodes["Hand" + s] = chain(int(near), pos[near], pose[J["Hand" + s]])
     radius = np.full(len(pos), 0.05)
-    radius[:nodes["Pelvis"] + 1] = trunk_radius
+    radius[: nodes["Pelvis"] + 1] = trunk_radius
     graph = SkeletalGraph(np.array(pos), np.array(par), radius).to_padded(128)
     return graph, np.array([pos[nodes[j]] for j in skeleton.LABELLED_JOINTS], np.float32)
 
@@ -430,7 +443,11 @@ def test_arms_along_the_torso_are_not_folded_onto_the_spine():
     assert np.all(joint_errors(joints[shoulders], pose[shoulders]) < 0.02)
     # Drawn to their whole branch (free_arm_length=0), the arms fold onto the spine: the elbows
     # end within 1 cm of the torso's axis (x = 0), 27 cm from the truth.
-    folded = np.asarray(fit.fit_skeleton(graph, TEMPLATE, init, labelled, params=fit.FitParams(girdle_prior_weight=0.0, free_arm_length=0.0)).joints)
+    folded = np.asarray(
+        fit.fit_skeleton(
+            graph, TEMPLATE, init, labelled, params=fit.FitParams(girdle_prior_weight=0.0, free_arm_length=0.0)
+        ).joints
+    )
     assert np.all(np.abs(folded[elbows, 0]) < 0.01) and np.all(joint_errors(folded[elbows], pose[elbows]) > 0.2)
 
 
@@ -446,7 +463,10 @@ def test_an_arm_along_the_torso_starts_with_its_elbow_at_the_side_of_the_hull(tr
     graph, labelled = _merged_arms_graph(pose, trunk_radius=trunk_radius)
     init = np.asarray(fit_init.init_joints_from_labels(labelled, TEMPLATE, graph))
     lengths = dict(zip(BONES, TEMPLATE.bone_lengths))
-    nodes, radius = np.asarray(graph.positions)[np.asarray(graph.mask)], np.asarray(graph.radius)[np.asarray(graph.mask)]
+    nodes, radius = (
+        np.asarray(graph.positions)[np.asarray(graph.mask)],
+        np.asarray(graph.radius)[np.asarray(graph.mask)],
+    )
 
     def depth(p):  # how far p lies inside the union of the scoop balls
         return np.max(radius - np.linalg.norm(nodes - p, axis=1))

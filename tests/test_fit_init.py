@@ -151,8 +151,11 @@ def test_init_params_reach_the_initialisation(guard):
 
     depths = []
     for target in (0.0, 0.05, 0.10):
-        init = np.asarray(fit_init.init_joints_from_labels(
-            labelled, TEMPLATE, graph, init_params=fit_init.InitParams(elbow_depth=target)))
+        init = np.asarray(
+            fit_init.init_joints_from_labels(
+                labelled, TEMPLATE, graph, init_params=fit_init.InitParams(elbow_depth=target)
+            )
+        )
         depths.append([depth(init[J[e]]) for _, _, e, _ in ARMS])
     depths = np.array(depths)
     assert np.all(np.diff(depths, axis=0) > 0.02), depths
@@ -187,8 +190,11 @@ def test_float_init_params_do_not_recompile(guard):
     f = fit_init._init_graph_jit
     fit_init.init_joints_from_labels(labelled, TEMPLATE, graph)
     size = f._cache_size()
-    for prm in (fit_init.InitParams(elbow_depth=0.08, elbow_depth_weight=2.0), fit_init.InitParams(hang_arm_length=0.0),
-                fit_init.InitParams(cost_cap=0.1**2, foot_side_weight=1.0, hand_side_weight=0.5)):
+    for prm in (
+        fit_init.InitParams(elbow_depth=0.08, elbow_depth_weight=2.0),
+        fit_init.InitParams(hang_arm_length=0.0),
+        fit_init.InitParams(cost_cap=0.1**2, foot_side_weight=1.0, hand_side_weight=0.5),
+    ):
         fit_init.init_joints_from_labels(labelled, TEMPLATE, graph, init_params=prm)
     assert f._cache_size() == size
     # counts set shapes: a new program

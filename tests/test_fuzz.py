@@ -38,14 +38,69 @@ EXAMPLES = int(os.environ.get("JAXSKEL_FUZZ_EXAMPLES", "60"))
 
 # Tokens the edits drop into a file: numbers the readers must refuse or survive, the keywords of
 # each format, and bytes that are not UTF-8 ('²' is a digit to str.isdigit but not to int()).
-TOKENS = [b"", b"nan", b"-nan", b"inf", b"-inf", b".inf", b".nan", b"1e999", b"-1", b"0", b"-0", b"1e-320",
-          b"9" * 25, b"x", b"0x10", b"\xc2\xb2", b"\xff", b"\x00", b"{", b"}", b"(", b")", b"[", b"]", b"~",
-          b":root", b":bonedata", b":hierarchy", b"begin", b"end", b"root", b"dof", b"limits", b":DEGREES",
-          b"JOINT", b"End", b"Site", b"ROOT", b"OFFSET", b"CHANNELS", b"MOTION", b"Frames:", b"Time:",
-          b"<data>", b"</data>", b"<rows>", b"&amp;", b"cameras:", b"- ", b"K:", b"width:", b"*a", b"&a"]
+TOKENS = [
+    b"",
+    b"nan",
+    b"-nan",
+    b"inf",
+    b"-inf",
+    b".inf",
+    b".nan",
+    b"1e999",
+    b"-1",
+    b"0",
+    b"-0",
+    b"1e-320",
+    b"9" * 25,
+    b"x",
+    b"0x10",
+    b"\xc2\xb2",
+    b"\xff",
+    b"\x00",
+    b"{",
+    b"}",
+    b"(",
+    b")",
+    b"[",
+    b"]",
+    b"~",
+    b":root",
+    b":bonedata",
+    b":hierarchy",
+    b"begin",
+    b"end",
+    b"root",
+    b"dof",
+    b"limits",
+    b":DEGREES",
+    b"JOINT",
+    b"End",
+    b"Site",
+    b"ROOT",
+    b"OFFSET",
+    b"CHANNELS",
+    b"MOTION",
+    b"Frames:",
+    b"Time:",
+    b"<data>",
+    b"</data>",
+    b"<rows>",
+    b"&amp;",
+    b"cameras:",
+    b"- ",
+    b"K:",
+    b"width:",
+    b"*a",
+    b"&a",
+]
 
-SETTINGS = settings(max_examples=EXAMPLES, derandomize=True, database=None, deadline=None,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=EXAMPLES,
+    derandomize=True,
+    database=None,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
 _at = st.floats(0.0, 1.0, exclude_max=True)  # a position, as a fraction of the file's length
 EDIT = st.one_of(
@@ -71,13 +126,13 @@ def apply_edits(data: bytes, edits) -> bytes:
         if kind == "truncate":
             data = data[:i]
         elif kind == "flip":
-            data = data[:i] + bytes([data[i] ^ (1 << edit[2])]) + data[i + 1:]
+            data = data[:i] + bytes([data[i] ^ (1 << edit[2])]) + data[i + 1 :]
         elif kind == "byte":
-            data = data[:i] + bytes([edit[2]]) + data[i + 1:]
+            data = data[:i] + bytes([edit[2]]) + data[i + 1 :]
         elif kind == "delete":
-            data = data[:i] + data[i + edit[2]:]
+            data = data[:i] + data[i + edit[2] :]
         elif kind == "repeat":
-            data = data[:i] + data[i:i + edit[2]] + data[i:]
+            data = data[:i] + data[i : i + edit[2]] + data[i:]
         elif kind == "token":  # replace the whitespace-separated token at i
             parts = re.split(rb"(\s+)", data)
             words = [k for k, p in enumerate(parts) if p.strip()]
@@ -249,14 +304,17 @@ def test_fuzz_mask_png(png_source, mode, tmp_path, edits):
 
 def _cuts(data: bytes, n: int) -> list[int]:
     evenly = np.linspace(0, len(data), n, dtype=int).tolist()
-    breaks = [k + 1 for k in range(len(data)) if data[k:k + 1] == b"\n"]
+    breaks = [k + 1 for k in range(len(data)) if data[k : k + 1] == b"\n"]
     return sorted(set(evenly + breaks[:: max(1, len(breaks) // n)]))
 
 
 def test_truncations_of_cmu_files(cmu_sources, tmp_path):
     asf, amc, bvh, skeleton = cmu_sources
-    for name, data, check, context in (("02.asf", asf, check_asf, None), ("02_05.amc", amc, check_amc, skeleton),
-                                       ("02_05.bvh", bvh, check_bvh, None)):
+    for name, data, check, context in (
+        ("02.asf", asf, check_asf, None),
+        ("02_05.amc", amc, check_amc, skeleton),
+        ("02_05.bvh", bvh, check_bvh, None),
+    ):
         outcomes = [fuzz_one(tmp_path, name, data[:cut], check, context) for cut in _cuts(data, 40)]
         assert outcomes[-1] == "parsed" and "error" in outcomes, name  # the whole file parses
 
@@ -271,8 +329,11 @@ def test_truncations_of_the_whole_cmu_amc(cmu_dir, tmp_path):
 
 
 def test_truncations_of_calibration_rig_and_mask(xml_source, rig_source, png_source, tmp_path):
-    for name, data, check in (("config.xml", xml_source, check_xml), ("rig.yaml", rig_source, check_rig),
-                              ("mask.png", png_source, check_mask)):
+    for name, data, check in (
+        ("config.xml", xml_source, check_xml),
+        ("rig.yaml", rig_source, check_rig),
+        ("mask.png", png_source, check_mask),
+    ):
         outcomes = [fuzz_one(tmp_path, name, data[:cut], check, None) for cut in _cuts(data, 40)]
         assert outcomes[-1] == "parsed" and "error" in outcomes, name
 

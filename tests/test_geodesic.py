@@ -37,7 +37,9 @@ def test_geodesics_equal_dijkstra_on_body_graphs(seed):
     rng = np.random.default_rng(100 + seed)
     graph, _ = body_graph(adult_template(), rng, jitter=0.005, spurious=seed, extreme=bool(seed % 2))
     n = int(np.sum(graph.mask))
-    np.testing.assert_allclose(np.asarray(geodesic.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL)
+    np.testing.assert_allclose(
+        np.asarray(geodesic.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL
+    )
     _check_end_structure(graph, geodesic.graph_geodesics(graph), 16)
 
 

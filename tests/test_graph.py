@@ -117,8 +117,8 @@ def test_to_padded_from_padded_round_trip():
     assert p.positions.shape == (32, 3) and p.positions.dtype == jnp.float32
     assert p.parent.dtype == jnp.int32 and p.mask.dtype == jnp.bool_ and p.radius.dtype == jnp.float32
     assert int(p.mask.sum()) == g.n_nodes and bool(p.mask[: g.n_nodes].all())
-    assert np.all(np.asarray(p.parent[g.n_nodes:]) == -1)
-    assert np.all(np.asarray(p.positions[g.n_nodes:]) == 0) and np.all(np.asarray(p.radius[g.n_nodes:]) == 0)
+    assert np.all(np.asarray(p.parent[g.n_nodes :]) == -1)
+    assert np.all(np.asarray(p.positions[g.n_nodes :]) == 0) and np.all(np.asarray(p.radius[g.n_nodes :]) == 0)
     back = SkeletalGraph.from_padded(p)
     np.testing.assert_array_equal(back.parent, g.parent)
     np.testing.assert_allclose(back.positions, g.positions, atol=FLOAT32_TOL)
@@ -128,8 +128,12 @@ def test_to_padded_from_padded_round_trip():
 def test_from_padded_renumbers_masked_rows():
     # real nodes at rows 0, 2, 5 (a chain 0 <- 2 <- 5); the others are padding
     pos = np.arange(18, dtype=np.float32).reshape(6, 3)
-    padded = PaddedGraph(jnp.asarray(pos), jnp.array([-1, -1, 0, -1, -1, 2], jnp.int32),
-                         jnp.array([1, 0, 1, 0, 0, 1], bool), jnp.ones(6, jnp.float32))
+    padded = PaddedGraph(
+        jnp.asarray(pos),
+        jnp.array([-1, -1, 0, -1, -1, 2], jnp.int32),
+        jnp.array([1, 0, 1, 0, 0, 1], bool),
+        jnp.ones(6, jnp.float32),
+    )
     g = SkeletalGraph.from_padded(padded)
     np.testing.assert_array_equal(g.parent, [-1, 0, 1])
     np.testing.assert_array_equal(g.positions, pos[[0, 2, 5]])

@@ -21,13 +21,21 @@ from jaxskel.skeleton import BONES, END_JOINTS, JOINT_INDEX, JOINTS, Template
 
 # A plausible adult (1.75 m) in a rest pose, z up, facing +x, the subject's left at +y.
 ADULT_REST = {
-    "Head": (0.0, 0.0, 1.63), "Neck": (0.0, 0.0, 1.45), "Pelvis": (0.0, 0.0, 0.97),
-    "ShoulderL": (0.0, 0.18, 1.42), "ShoulderR": (0.0, -0.18, 1.42),
-    "ElbowL": (0.0, 0.18, 1.12), "ElbowR": (0.0, -0.18, 1.12),
-    "HandL": (0.0, 0.18, 0.76), "HandR": (0.0, -0.18, 0.76),
-    "HipL": (0.0, 0.09, 0.92), "HipR": (0.0, -0.09, 0.92),
-    "KneeL": (0.0, 0.09, 0.50), "KneeR": (0.0, -0.09, 0.50),
-    "FootL": (0.16, 0.09, 0.02), "FootR": (0.16, -0.09, 0.02),
+    "Head": (0.0, 0.0, 1.63),
+    "Neck": (0.0, 0.0, 1.45),
+    "Pelvis": (0.0, 0.0, 0.97),
+    "ShoulderL": (0.0, 0.18, 1.42),
+    "ShoulderR": (0.0, -0.18, 1.42),
+    "ElbowL": (0.0, 0.18, 1.12),
+    "ElbowR": (0.0, -0.18, 1.12),
+    "HandL": (0.0, 0.18, 0.76),
+    "HandR": (0.0, -0.18, 0.76),
+    "HipL": (0.0, 0.09, 0.92),
+    "HipR": (0.0, -0.09, 0.92),
+    "KneeL": (0.0, 0.09, 0.50),
+    "KneeR": (0.0, -0.09, 0.50),
+    "FootL": (0.16, 0.09, 0.02),
+    "FootR": (0.16, -0.09, 0.02),
 }
 HEAD_TOP = 0.12  # the root sits this far above the Head joint (the crown; the voxel seed)
 SHIN = 0.42  # knee to ankle; the foot then turns forward
@@ -56,7 +64,6 @@ def random_pose(template: Template, rng: np.random.Generator, extreme: bool = Fa
     Returns the 15 joints plus ``HeadTop``, ``AnkleL``, ``AnkleR``. Lengths come from the template,
     except the leg below the knee (shin + forward-pointing foot, see SHIN and FOOT).
     """
-    rest = {j: template.rest_positions[JOINT_INDEX[j]] for j in JOINTS}
     length = {c: np.linalg.norm(template.rest_positions[c] - template.rest_positions[p]) for p, c in BONES}
     L = lambda j: length[JOINT_INDEX[j]]  # noqa: E731
     deg = np.pi / 180
@@ -110,11 +117,23 @@ def _unit(v):
 # Keypoint tree of the sampled graph, rooted at the crown; the arms leave the torso at the neck and
 # the legs at the pelvis, as in a scooped voxel body.
 BODY_EDGES = (
-    ("HeadTop", "Head"), ("Head", "Neck"),
-    ("Neck", "ShoulderL"), ("ShoulderL", "ElbowL"), ("ElbowL", "HandL"),
-    ("Neck", "ShoulderR"), ("ShoulderR", "ElbowR"), ("ElbowR", "HandR"),
-    ("Neck", "Pelvis"), ("Pelvis", "HipL"), ("HipL", "KneeL"), ("KneeL", "AnkleL"), ("AnkleL", "FootL"),
-    ("Pelvis", "HipR"), ("HipR", "KneeR"), ("KneeR", "AnkleR"), ("AnkleR", "FootR"),
+    ("HeadTop", "Head"),
+    ("Head", "Neck"),
+    ("Neck", "ShoulderL"),
+    ("ShoulderL", "ElbowL"),
+    ("ElbowL", "HandL"),
+    ("Neck", "ShoulderR"),
+    ("ShoulderR", "ElbowR"),
+    ("ElbowR", "HandR"),
+    ("Neck", "Pelvis"),
+    ("Pelvis", "HipL"),
+    ("HipL", "KneeL"),
+    ("KneeL", "AnkleL"),
+    ("AnkleL", "FootL"),
+    ("Pelvis", "HipR"),
+    ("HipR", "KneeR"),
+    ("KneeR", "AnkleR"),
+    ("AnkleR", "FootR"),
 )
 
 
@@ -202,7 +221,9 @@ def body_graph(template, rng, jitter=0.005, spurious=0, extreme=False, max_nodes
     positions, parent, node_of = sample_tree(points, BODY_EDGES, "HeadTop", jitter=jitter, rng=rng)
     truth = {"Head": 0, **{j: node_of[j] for j in END_JOINTS[1:]}, "Neck": node_of["Neck"], "Pelvis": node_of["Pelvis"]}
     if spurious:
-        positions, parent = add_spurious_branches(positions, parent, spurious, rng, avoid=[truth[j] for j in END_JOINTS])
+        positions, parent = add_spurious_branches(
+            positions, parent, spurious, rng, avoid=[truth[j] for j in END_JOINTS]
+        )
     return pad(positions, parent, max_nodes), truth
 
 
@@ -211,8 +232,12 @@ def model_template_descriptors(template, **kwargs):
     HEAD_TOP above the Head joint and each leg runs knee-ankle-toe instead of knee-toe."""
     from jaxskel import template_graph
 
-    straight = np.linalg.norm(template.rest_positions[JOINT_INDEX["FootL"]] - template.rest_positions[JOINT_INDEX["KneeL"]])
-    return template_graph.template_descriptors(template, head_offset=HEAD_TOP, foot_offset=SHIN + np.hypot(*FOOT) - straight, **kwargs)
+    straight = np.linalg.norm(
+        template.rest_positions[JOINT_INDEX["FootL"]] - template.rest_positions[JOINT_INDEX["KneeL"]]
+    )
+    return template_graph.template_descriptors(
+        template, head_offset=HEAD_TOP, foot_offset=SHIN + np.hypot(*FOOT) - straight, **kwargs
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -253,7 +278,7 @@ def dijkstra_matrix(graph: PaddedGraph):
     pos = np.asarray(graph.positions, np.float64)
     par = np.asarray(graph.parent)
     n = int(np.sum(graph.mask))
-    child = np.flatnonzero((par[:n] >= 0))
+    child = np.flatnonzero(par[:n] >= 0)
     weight = np.linalg.norm(pos[child] - pos[par[child]], axis=1)
     adjacency = coo_matrix((weight, (child, par[child])), shape=(n, n))
     return dijkstra(adjacency, directed=False)
@@ -354,7 +379,9 @@ def test_labels_posed_body_graphs(seed):
     np.testing.assert_allclose(labels.positions(graph)[0], np.asarray(graph.positions)[0])
     assert labels.node("HandL") == truth["HandL"]
     # the plain template (no offsets) labels the end nodes too, thanks to the scale normalisation
-    assert _five(match.label_graph(graph, template_graph.template_descriptors(template))) == {j: truth[j] for j in END_JOINTS}
+    assert _five(match.label_graph(graph, template_graph.template_descriptors(template))) == {
+        j: truth[j] for j in END_JOINTS
+    }
 
 
 def test_soft_dtw_labels_with_negative_costs():
@@ -410,9 +437,13 @@ def _random_rotation(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 @settings(max_examples=12, deadline=None, derandomize=True)
@@ -453,12 +484,15 @@ def test_labelling_is_invariant_to_spurious_branches(seed, count):
     base = _labelled(graph, td)
     _check_labels(base, graph, truth, check_interior=False)
     n = int(np.sum(graph.mask))
-    positions, parent = add_spurious_branches(np.asarray(graph.positions)[:n], np.asarray(graph.parent)[:n], count, rng,
-                                              avoid=[truth[j] for j in END_JOINTS])
+    positions, parent = add_spurious_branches(
+        np.asarray(graph.positions)[:n], np.asarray(graph.parent)[:n], count, rng, avoid=[truth[j] for j in END_JOINTS]
+    )
     labels = _labelled(pad(positions, parent), td)
     assert labels.status == "ok"
     np.testing.assert_array_equal(labels.nodes[:5], base.nodes[:5])
-    assert labels.num_end_nodes == 5 + count and set(labels.spurious) == set(range(n, len(parent))) & set(labels.end_nodes)
+    assert labels.num_end_nodes == 5 + count and set(labels.spurious) == set(range(n, len(parent))) & set(
+        labels.end_nodes
+    )
     for k in (5, 6):
         assert np.linalg.norm(positions[labels.nodes[k]] - positions[base.nodes[k]]) < INTERIOR_TOL
 
@@ -467,7 +501,9 @@ def _drop_limb(template, rng, limb):
     chain = {"HandL": ["Neck", "ShoulderL", "ElbowL", "HandL"], "HandR": ["Neck", "ShoulderR", "ElbowR", "HandR"]}[limb]
     removed = set(zip(chain[:-1], chain[1:]))
     points = random_pose(template, rng)
-    positions, parent, node_of = sample_tree(points, [e for e in BODY_EDGES if e not in removed], "HeadTop", jitter=0.003, rng=rng)
+    positions, parent, node_of = sample_tree(
+        points, [e for e in BODY_EDGES if e not in removed], "HeadTop", jitter=0.003, rng=rng
+    )
     truth = {"Head": 0, **{j: node_of.get(j, -1) for j in END_JOINTS[1:]}}
     return positions, parent, node_of, truth, points
 
@@ -532,7 +568,9 @@ def test_scooped_bodies_geodesics_and_labels(pose, yaw):
 
     graph, landmarks = _scooped_body(pose, yaw)
     n = int(np.sum(graph.mask))
-    np.testing.assert_allclose(np.asarray(geodesic.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL)
+    np.testing.assert_allclose(
+        np.asarray(geodesic.geodesic_matrix(graph))[:n, :n], dijkstra_matrix(graph), atol=GEODESIC_TOL
+    )
     _check_end_structure(graph, geodesic.graph_geodesics(graph), 16)
     labels = match.label_graph(graph, template_graph.template_descriptors(adult_template()))
     assert labels.status == "ok"
@@ -553,8 +591,9 @@ def test_scooped_body_with_a_hand_on_the_hip():
     graph, landmarks = _scooped_body("loop", 45.0)
     template = adult_template()
     loose = match.label_graph(graph, template_graph.template_descriptors(template))
-    strict = match.label_graph(graph, template_graph.template_descriptors(template, paths="bones"),
-                               match.MatchOptions(reject_depth=0.1))
+    strict = match.label_graph(
+        graph, template_graph.template_descriptors(template, paths="bones"), match.MatchOptions(reject_depth=0.1)
+    )
     assert loose.status == "ok" and loose.node("HandR") >= 0 and loose.spurious.size == 0
     assert strict.status == "rejected" and strict.node("HandR") == -1
     assert list(strict.spurious) == [loose.node("HandR")]
@@ -568,9 +607,32 @@ def test_scooped_body_with_a_hand_on_the_hip():
 # ------------------------------------------------------------------------------------------------
 # CMU motion capture
 
-CMU_KEEP = {"lhipjoint", "lfemur", "ltibia", "lfoot", "rhipjoint", "rfemur", "rtibia", "rfoot", "lowerback", "upperback",
-            "thorax", "lowerneck", "upperneck", "head", "lclavicle", "lhumerus", "lradius", "lwrist", "lhand",
-            "rclavicle", "rhumerus", "rradius", "rwrist", "rhand"}
+CMU_KEEP = {
+    "lhipjoint",
+    "lfemur",
+    "ltibia",
+    "lfoot",
+    "rhipjoint",
+    "rfemur",
+    "rtibia",
+    "rfoot",
+    "lowerback",
+    "upperback",
+    "thorax",
+    "lowerneck",
+    "upperneck",
+    "head",
+    "lclavicle",
+    "lhumerus",
+    "lradius",
+    "lwrist",
+    "lhand",
+    "rclavicle",
+    "rhumerus",
+    "rradius",
+    "rwrist",
+    "rhand",
+}
 CMU_TRUTH = {"Head": "head", "HandL": "lhand", "HandR": "rhand", "FootL": "lfoot", "FootR": "rfoot"}
 
 
@@ -635,8 +697,10 @@ def scooped_cmu(cmu_dir):
     frames = []
     for f in REAL_FRAMES:
         carved = carve.carve_frame(render.render_silhouettes(rig, positions[f], names), carver)
-        graph = prune_graph(scoop.scoop_skeleton(carved.occupancy, carved.grid, options.scoop).graph,
-                            **dataclasses.asdict(options.prune))
+        graph = prune_graph(
+            scoop.scoop_skeleton(carved.occupancy, carved.grid, options.scoop).graph,
+            **dataclasses.asdict(options.prune),
+        )
         frames.append((f, graph, graph.to_padded(options.max_nodes), truth[f]))
     return frames, skeleton.template_from_asf(skel)
 
@@ -654,8 +718,9 @@ def test_scooped_cmu_frames_geodesics_equal_dijkstra(scooped_cmu):
 
     for _, _, padded, _ in scooped_cmu[0]:
         n = int(np.sum(padded.mask))
-        np.testing.assert_allclose(np.asarray(geodesic.geodesic_matrix(padded))[:n, :n], dijkstra_matrix(padded),
-                                   atol=GEODESIC_TOL)
+        np.testing.assert_allclose(
+            np.asarray(geodesic.geodesic_matrix(padded))[:n, :n], dijkstra_matrix(padded), atol=GEODESIC_TOL
+        )
         _check_end_structure(padded, geodesic.graph_geodesics(padded), 16)
 
 
@@ -783,14 +848,21 @@ def test_labelling_accuracy_bound_before_pruning(cmu_dir):
     # no graph has an end node near it, and no labelling can be right.
     punch = experiment.run(step=10_000, offset=440, sequences=["02_05"], cmu_dir=cmu_dir, progress=False)
     bound = punch["graph_quality"]["reachable_before_pruning"]
-    assert [(f["frame"], f["reachable_before_pruning"]) for f in punch["frames"]] == [(440, [True, True, False, True, True])]
+    assert [(f["frame"], f["reachable_before_pruning"]) for f in punch["frames"]] == [
+        (440, [True, True, False, True, True])
+    ]
     assert bound["frames"] == 0 and bound["either_graph"] == 0 and bound["unreachable"]["HandR"] == 1
     assert punch["total"]["default"]["correct_lr"] == 0
     # Frame 260: the scooped graph has an end node at the right hand, and pruning removed it.
     pruned = experiment.run(step=10_000, offset=260, sequences=["02_05"], cmu_dir=cmu_dir, progress=False)
     bound = pruned["graph_quality"]["reachable_before_pruning"]
-    assert pruned["frames"][0]["reachable_before_pruning"] == [True] * 5 and not pruned["frames"][0]["default"]["reachable"]
-    assert bound["frames"] == 1 and bound["either_graph"] == 1 and pruned["total"]["default"]["unreachable"]["HandR"] == 1
+    assert (
+        pruned["frames"][0]["reachable_before_pruning"] == [True] * 5
+        and not pruned["frames"][0]["default"]["reachable"]
+    )
+    assert (
+        bound["frames"] == 1 and bound["either_graph"] == 1 and pruned["total"]["default"]["unreachable"]["HandR"] == 1
+    )
 
 
 def test_hull_variants_counts_voxels_outside_every_bone():

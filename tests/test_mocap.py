@@ -59,12 +59,14 @@ def test_frame_counts_match_the_readme(cmu_dir, cmu_trials):
 
 
 def test_fk_keeps_every_bone_length_in_every_frame(cmu_trials):
-    for trial, (skeleton, motion, positions, names) in cmu_trials.items():
+    for trial, (skeleton, _motion, positions, names) in cmu_trials.items():
         index = {n: i for i, n in enumerate(names)}
         assert names[0] == "root" and names[1:] == skeleton.bone_names
         for bone in skeleton.bones:
             lengths = np.linalg.norm(positions[:, index[bone.name]] - positions[:, index[bone.parent]], axis=-1)
-            np.testing.assert_allclose(lengths, bone.length, rtol=0, atol=BONE_LENGTH_TOL, err_msg=f"{trial} {bone.name}")
+            np.testing.assert_allclose(
+                lengths, bone.length, rtol=0, atol=BONE_LENGTH_TOL, err_msg=f"{trial} {bone.name}"
+            )
 
 
 def test_subjects_stand_upright_in_frame_one(cmu_trials):
@@ -91,7 +93,9 @@ def test_asf_values_read_as_in_the_file(cmu_dir):
     scale = 0.0254 / 0.45
     assert skeleton.length_scale == pytest.approx(scale)
     assert femur.length == pytest.approx(7.61162 * scale)
-    np.testing.assert_allclose(femur.direction, np.array([0.34202, -0.939693, 0.0]) / np.linalg.norm([0.34202, -0.939693, 0.0]))
+    np.testing.assert_allclose(
+        femur.direction, np.array([0.34202, -0.939693, 0.0]) / np.linalg.norm([0.34202, -0.939693, 0.0])
+    )
     assert femur.axis == (0.0, 0.0, 20.0) and femur.axis_order == "XYZ"
     assert femur.dof == ("rx", "ry", "rz") and femur.limits == ((-160.0, 20.0), (-70.0, 70.0), (-60.0, 70.0))
     assert femur.parent == "lhipjoint" and skeleton.bone("lhipjoint").dof == ()
@@ -127,7 +131,11 @@ def _scipy_fk(skeleton: mocap.AsfSkeleton, frame: dict[str, list[float]]) -> dic
             continue
         order = bone.axis_order.lower()
         c = Rotation.from_euler(order, [bone.axis["xyz".index(a)] for a in order], degrees=True)
-        m = Rotation.from_euler("".join(d[1] for d in bone.dof), frame[bone.name], degrees=True) if bone.dof else Rotation.identity()
+        m = (
+            Rotation.from_euler("".join(d[1] for d in bone.dof), frame[bone.name], degrees=True)
+            if bone.dof
+            else Rotation.identity()
+        )
         rotation[bone.name] = rotation[bone.parent] * c * m * c.inv()
         tip[bone.name] = tip[bone.parent] + bone.length * rotation[bone.name].apply(bone.direction)
     y_up_to_z_up = Rotation.from_euler("x", 90, degrees=True)  # (x, y, z) -> (x, -z, y)
@@ -161,10 +169,13 @@ def test_known_answer_chain(tmp_path):
     # Frame 1 (y up): a's tip = (1,2,3) + Ry(90)(1,0,0) = (1,2,2); b's tip = + Ry(90)(0,0.5,0) = (1,2.5,2).
     # Frame 2: the root's ry 90 turns a's tip to (1,2,3) + Ry(180)(1,0,0) = (0,2,3), b's to (0,2.5,3).
     # z up: (x, y, z) -> (x, -z, y).
-    expected = np.array([
-        [[1, -3, 2], [1, -2, 2], [1, -2, 2.5]],
-        [[1, -3, 2], [0, -3, 2], [0, -3, 2.5]],
-    ], dtype=float)
+    expected = np.array(
+        [
+            [[1, -3, 2], [1, -2, 2], [1, -2, 2.5]],
+            [[1, -3, 2], [0, -3, 2], [0, -3, 2.5]],
+        ],
+        dtype=float,
+    )
     np.testing.assert_allclose(positions, expected, atol=1e-12)
 
 
@@ -173,9 +184,11 @@ def test_crlf_lf_and_radians_read_the_same(tmp_path):
     text = source.read_text()
     (tmp_path / "lf.asf").write_text(text)
     (tmp_path / "crlf.asf").write_bytes(text.replace("\n", "\r\n").encode())
+
     # The same skeleton with its angles in radians: only the (zero) axes and the limits change.
     def to_rad(match):
         return f"({float(np.deg2rad(float(match.group(1))))!r} {float(np.deg2rad(float(match.group(2))))!r})"
+
     rad = re.sub(r"\(([-\d.]+) ([-\d.]+)\)", to_rad, text.replace("angle deg", "angle rad"))
     (tmp_path / "rad.asf").write_text(rad)
     lf, crlf, rad_sk = (mocap.read_asf(tmp_path / f"{n}.asf") for n in ("lf", "crlf", "rad"))
@@ -195,7 +208,9 @@ def test_crlf_lf_and_radians_read_the_same(tmp_path):
         elif len(parts) > 1 and not line.startswith("#"):
             vals = [float(v) for v in parts[1:]]
             start = 3 if parts[0] == "root" else 0
-            radians.append(" ".join([parts[0]] + [repr(v if k < start else float(np.deg2rad(v))) for k, v in enumerate(vals)]))
+            radians.append(
+                " ".join([parts[0]] + [repr(v if k < start else float(np.deg2rad(v))) for k, v in enumerate(vals)])
+            )
         else:
             radians.append(line)
     (tmp_path / "rad.amc").write_text("\n".join(radians) + "\n")
@@ -215,7 +230,9 @@ def test_amc_bone_lines_in_any_order(tmp_path):
     mocap.write_amc(path, skeleton, motion)
     lines = path.read_text().splitlines()
     frame2 = lines.index("2")
-    lines[frame2 + 1:frame2 + 30] = lines[frame2 + 1:frame2 + 30][::-1] + ["lhipjoint"]  # dof-less bones may be listed
+    lines[frame2 + 1 : frame2 + 30] = lines[frame2 + 1 : frame2 + 30][::-1] + [
+        "lhipjoint"
+    ]  # dof-less bones may be listed
     path.write_text("\n".join(lines) + "\n")
     # (root translations go through cm and back: 1 ulp)
     np.testing.assert_allclose(mocap.read_amc(path, skeleton).values, motion.values, rtol=1e-15, atol=1e-15)
@@ -310,7 +327,9 @@ def test_amc_other_structure_errors(amc_lines):
 def test_bad_asf(tmp_path):
     text = (Path(builtin.__file__).parent / "data" / "builtin.asf").read_text().splitlines()
     where = {k: i for i, k in reversed(list(enumerate(text)))}  # first line of each text
-    femur_length = next(i for i, t in enumerate(text) if t.strip().startswith("length") and i > where["    name lfemur"])
+    femur_length = next(
+        i for i, t in enumerate(text) if t.strip().startswith("length") and i > where["    name lfemur"]
+    )
     end_of_femur = next(i for i in range(femur_length, len(text)) if text[i].strip() == "end")
     hierarchy = text.index("    lfemur ltibia")
     cases = [
@@ -369,10 +388,14 @@ def test_builtin_walk_is_plausible():
     # One foot is always on the floor and none goes through it; swing feet lift less than 30 cm.
     # The sole is the ball, the toe tip, or at heel strike the ankle less its standing height above the ball.
     rest, _ = mocap.rest_positions(skeleton)
-    heels = [positions[:, index[f"{s}tibia"], 2] - (rest[index[f"{s}tibia"], 2] - rest[index[f"{s}foot"], 2]) for s in "lr"]
+    heels = [
+        positions[:, index[f"{s}tibia"], 2] - (rest[index[f"{s}tibia"], 2] - rest[index[f"{s}foot"], 2]) for s in "lr"
+    ]
     sole = np.min([*heels, *feet.T], axis=0)
     np.testing.assert_allclose(sole, builtin.SOLE_CLEARANCE, atol=1e-9)
-    assert feet.min() > builtin.SOLE_CLEARANCE - 1e-9 and np.mean(feet.min(axis=1) < builtin.SOLE_CLEARANCE + 0.005) > 0.8
+    assert (
+        feet.min() > builtin.SOLE_CLEARANCE - 1e-9 and np.mean(feet.min(axis=1) < builtin.SOLE_CLEARANCE + 0.005) > 0.8
+    )
     assert feet.max() < 0.30
     # Straight ahead (-y) at 1.3 m/s, passing the origin half-way; the pelvis stays ~1 m up.
     root = positions[:, 0]

@@ -56,8 +56,9 @@ def execute(nb, tmp_path: Path, cwd: Path):
     specs = KernelSpecManager(kernel_dirs=[str(prefix / "share" / "jupyter" / "kernels")])
     assert specs.get_kernel_spec(KERNEL_NAME).argv[0] == sys.executable
     km = KernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=specs)
-    client = NotebookClient(nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME,
-                            resources={"metadata": {"path": str(cwd)}})
+    client = NotebookClient(
+        nb, km=km, timeout=CELL_TIMEOUT_S, kernel_name=KERNEL_NAME, resources={"metadata": {"path": str(cwd)}}
+    )
     return client.execute()
 
 
@@ -99,8 +100,14 @@ def test_ablation_notebook_runs_on_a_subset(cmu_dir, tmp_path, monkeypatch):
     frames_per_sequence = 3
     out_json = tmp_path / "results.json"
     nb = nbformat.read(ABLATION, as_version=4)
-    inject_parameters(nb, CMU_DIR=str(cmu_dir), SEQUENCES=sequences, FRAME_STEP=60,
-                      MAX_FRAMES=frames_per_sequence, OUT_JSON=str(out_json))
+    inject_parameters(
+        nb,
+        CMU_DIR=str(cmu_dir),
+        SEQUENCES=sequences,
+        FRAME_STEP=60,
+        MAX_FRAMES=frames_per_sequence,
+        OUT_JSON=str(out_json),
+    )
     executed = execute(nb, tmp_path, NOTEBOOKS)
 
     errors = [out for cell in executed.cells for out in cell.get("outputs", []) if out.get("output_type") == "error"]

@@ -89,8 +89,23 @@ def test_batched_estimates_equal_single_frames(walk):
 
 def test_estimate_command_on_the_real_four_camera_scene(silhouettes_dir, tmp_path):
     scene = silhouettes_dir / REAL_SCENE
-    code = main(["estimate", "--rig", str(scene), "--silhouettes", str(scene), "--mask-glob", "bgmask_opening_contouring_*",
-                 "--threshold", "127", "--up-axis=-z", "--head-at-top", "--out", str(tmp_path)])
+    code = main(
+        [
+            "estimate",
+            "--rig",
+            str(scene),
+            "--silhouettes",
+            str(scene),
+            "--mask-glob",
+            "bgmask_opening_contouring_*",
+            "--threshold",
+            "127",
+            "--up-axis=-z",
+            "--head-at-top",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     records = json.loads((tmp_path / "joints.json").read_text())
     assert len(records) == 1 and records[0]["joints"] is not None, records[0]["status"]
@@ -137,7 +152,9 @@ def test_jumping_jacks_frames_the_paper_grid_cuts_are_labelled_on_the_fallback_g
     rig = batch.sequence_rig(config, positions)
     template = skeleton.template_from_asf(skel)
     default = pipeline.PoseEstimator(rig, template)
-    alone = pipeline.PoseEstimator(rig, template, dataclasses.replace(pipeline.PipelineOptions(), fallback_grid_shape=None))
+    alone = pipeline.PoseEstimator(
+        rig, template, dataclasses.replace(pipeline.PipelineOptions(), fallback_grid_shape=None)
+    )
     truth = skeleton.cmu_joints(positions, names)
     ends = [JOINT_INDEX[j] for j in skeleton.END_JOINTS]
     for frame in (1300, 1960):
@@ -195,7 +212,9 @@ def test_paper_options_switch_every_addition_off():
     # the grid and the parameters of the paper's own steps are the default method's
     default = pipeline.PipelineOptions()
     assert (paper.grid_shape, paper.voxel_size, paper.carve) == (default.grid_shape, default.voxel_size, default.carve)
-    assert paper.scoop.step_factor == default.scoop.step_factor and paper.prune.prune_factor == default.prune.prune_factor
+    assert (
+        paper.scoop.step_factor == default.scoop.step_factor and paper.prune.prune_factor == default.prune.prune_factor
+    )
 
 
 def test_paper_method_estimates_the_walk_with_bone_lengths_kept(walk):

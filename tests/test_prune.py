@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from test_graph import PATH_TOL, _graph_from_chains, _scipy_distances
 
 from jaxskel.errors import InputError
 from jaxskel.graph import SkeletalGraph
 from jaxskel.prune import cut_gaps, drop_branch, prune_graph, voxel_contacts
-from test_graph import PATH_TOL, _graph_from_chains, _scipy_distances
 
 
 def _is_tree(g):
@@ -61,8 +61,9 @@ def test_plain_paper_pruning_on_a_hand_made_tree():
     threshold 5 cm) carries a 6 cm stub: not short, it stays. Junction C (node 18, radius 4 cm:
     threshold 10 cm) carries a 3 cm stub and the trunk's last 6 cm: the stub goes, then the trunk's
     end branch runs up to B, 15 cm against B's 5 cm, and stays."""
-    g = _graph_from_chains([(0, (0, 0, -1), 20), (5, (1, 0, 0), 3), (5, (-1, 0, 0), 2), (15, (1, 0, 0), 2),
-                            (18, (0, 1, 0), 1)])
+    g = _graph_from_chains(
+        [(0, (0, 0, -1), 20), (5, (1, 0, 0), 3), (5, (-1, 0, 0), 2), (15, (1, 0, 0), 2), (18, (0, 1, 0), 1)]
+    )
     radius = np.full(g.n_nodes, 0.02)
     radius[[5, 18]] = 0.05, 0.04
     g = SkeletalGraph(g.positions, g.parent, radius)
@@ -93,8 +94,9 @@ def test_the_additions_switched_off_give_the_paper_pruning(body, min_end_nodes):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(3, 60), st.integers(0, 2**31 - 1), st.floats(0.0, 4.0), st.sampled_from([0.0, 0.05]),
-       st.integers(0, 6))
+@given(
+    st.integers(3, 60), st.integers(0, 2**31 - 1), st.floats(0.0, 4.0), st.sampled_from([0.0, 0.05]), st.integers(0, 6)
+)
 def test_paper_pruning_equals_the_plain_rule_on_random_trees(n, seed, factor, min_length, min_end_nodes):
     rng = np.random.default_rng(seed)
     parent = np.array([-1] + [int(rng.integers(0, i)) for i in range(1, n)])
@@ -102,8 +104,9 @@ def test_paper_pruning_equals_the_plain_rule_on_random_trees(n, seed, factor, mi
     for i in range(1, n):
         positions[i] = positions[parent[i]] + rng.normal(scale=0.05, size=3)
     g = SkeletalGraph(positions, parent, rng.uniform(0.005, 0.05, n))
-    p = prune_graph(g, prune_factor=factor, min_length=min_length, min_end_nodes=min_end_nodes, rise_weight=0.0,
-                    cut_weight=0.0)
+    p = prune_graph(
+        g, prune_factor=factor, min_length=min_length, min_end_nodes=min_end_nodes, rise_weight=0.0, cut_weight=0.0
+    )
     kept = _paper_pruning(g, factor, min_length, min_end_nodes)
     np.testing.assert_array_equal(p.positions, g.positions[kept])
     assert _is_tree(p)
@@ -260,8 +263,9 @@ def test_cut_gaps_equal_dijkstra_on_random_trees_with_random_contacts(n, seed):
 
 def test_prune_keeps_the_end_contacts_of_the_remaining_ends():
     g, ends = _stub_at_a_cut()
-    with_contacts = SkeletalGraph(g.positions, g.parent, g.radius, g.voxels, g.node_of_voxel,
-                                  voxel_contacts(g, g.end_nodes()))
+    with_contacts = SkeletalGraph(
+        g.positions, g.parent, g.radius, g.voxels, g.node_of_voxel, voxel_contacts(g, g.end_nodes())
+    )
     for cut_weight in (0.0, 0.1):
         p = prune_graph(with_contacts, min_end_nodes=3, cut_weight=cut_weight)
         assert p.n_nodes < g.n_nodes
@@ -295,9 +299,16 @@ def test_prune_gives_voxels_of_removed_nodes_to_the_junction():
 
 def test_prune_rejects_bad_parameters():
     g = _graph_from_chains([(0, (0, 0, -1), 3)])
-    for kwargs in ({"prune_factor": -1.0}, {"min_length": float("nan")}, {"min_end_nodes": -1},
-                   {"rise_weight": -0.1}, {"rise_weight": float("inf")}, {"upper_body": 1.5},
-                   {"cut_weight": -0.1}, {"cut_gap": float("nan")}):
+    for kwargs in (
+        {"prune_factor": -1.0},
+        {"min_length": float("nan")},
+        {"min_end_nodes": -1},
+        {"rise_weight": -0.1},
+        {"rise_weight": float("inf")},
+        {"upper_body": 1.5},
+        {"cut_weight": -0.1},
+        {"cut_gap": float("nan")},
+    ):
         with pytest.raises(InputError):
             prune_graph(g, **kwargs)
 
@@ -313,8 +324,11 @@ def test_drop_branch_removes_one_end_branch_as_pruning_does():
     assert dropped.n_nodes == 11 and list(dropped.end_nodes()) == [0, 10] and _is_tree(dropped)
     assert list(dropped.node_of_voxel[11:]) == [5, 5]
     pruned = prune_graph(g, prune_factor=0.0, min_length=0.1, min_end_nodes=0)
-    for a, b in ((dropped.positions, pruned.positions), (dropped.parent, pruned.parent),
-                 (dropped.node_of_voxel, pruned.node_of_voxel)):
+    for a, b in (
+        (dropped.positions, pruned.positions),
+        (dropped.parent, pruned.parent),
+        (dropped.node_of_voxel, pruned.node_of_voxel),
+    ):
         np.testing.assert_array_equal(a, b)
     # with two limbs on node 5, dropping the long one keeps the stub
     two = _graph_from_chains([(0, (0, 0, -1), 10), (5, (1, 0, 0), 2), (5, (-1, 0, 0), 6)])

@@ -44,8 +44,12 @@ def ray_hits(mesh, origin, directions):
         if len(near) == 0:
             continue
         index_triangle, _, _ = trimesh.ray.ray_triangle.ray_triangle_id(
-            triangles[near], origin[None], d[None], triangles_normal=mesh.face_normals[near],
-            tree=BruteForceTree(triangles[near]), multiple_hits=False,
+            triangles[near],
+            origin[None],
+            d[None],
+            triangles_normal=mesh.face_normals[near],
+            tree=BruteForceTree(triangles[near]),
+            multiple_hits=False,
         )
         hit[i] = len(index_triangle) > 0
     return hit
@@ -61,7 +65,7 @@ def sample_pixels(silhouette, rng, n_random=N_RANDOM_PIXELS, n_border=N_BORDER_P
     border = np.zeros_like(silhouette)
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
-            border |= padded[1 + dr:H + 1 + dr, 1 + dc:W + 1 + dc] != silhouette
+            border |= padded[1 + dr : H + 1 + dr, 1 + dc : W + 1 + dc] != silhouette
     br, bc = np.nonzero(border)
     pick = rng.choice(len(br), size=min(n_border, len(br)), replace=False)
     return np.concatenate([r, br[pick]]), np.concatenate([c, bc[pick]])
@@ -75,7 +79,9 @@ def pinhole_ray_directions(camera, rows, cols):
     return np.column_stack([x, y, np.ones_like(x)]) @ camera.R
 
 
-def check_against_ray_casting(rig, mesh, silhouettes, rng, directions_of=None, n_pixels=(N_RANDOM_PIXELS, N_BORDER_PIXELS)):
+def check_against_ray_casting(
+    rig, mesh, silhouettes, rng, directions_of=None, n_pixels=(N_RANDOM_PIXELS, N_BORDER_PIXELS)
+):
     for i, camera in enumerate(rig.cameras):
         rows, cols = sample_pixels(silhouettes[i], rng, *n_pixels)
         if directions_of is None:
@@ -86,7 +92,9 @@ def check_against_ray_casting(rig, mesh, silhouettes, rng, directions_of=None, n
         rendered = silhouettes[i][rows, cols]
         assert hits.any() and not hits.all()
         wrong = np.nonzero(hits != rendered)[0]
-        assert len(wrong) == 0, f"{camera.name}: {len(wrong)} of {len(rows)} pixels disagree, e.g. {list(zip(rows[wrong][:5], cols[wrong][:5], strict=True))}"
+        assert len(wrong) == 0, (
+            f"{camera.name}: {len(wrong)} of {len(rows)} pixels disagree, e.g. {list(zip(rows[wrong][:5], cols[wrong][:5], strict=True))}"
+        )
 
 
 def distorted_ray_directions(camera, rows, cols):
@@ -166,7 +174,9 @@ def check_sphere(camera, center, radius, xy):
 def test_sphere_silhouette_is_the_analytic_ellipse():
     # off-axis (the projection is a true ellipse, not a circle), with skewed intrinsics
     camera = cam.look_at_camera((3.0, -2.0, 1.5), (0.0, 0.0, 1.0), width=320, height=240, focal_px=300.0)
-    camera = cam.Camera(K=camera.K + [[0, 2.0, 0], [0, 0, 0], [0, 0, 0]], R=camera.R, t=camera.t, width=320, height=240, name="skew")
+    camera = cam.Camera(
+        K=camera.K + [[0, 2.0, 0], [0, 0, 0], [0, 0, 0]], R=camera.R, t=camera.t, width=320, height=240, name="skew"
+    )
     xy = cam.undistort_points(camera.K, camera.dist, cam.pixel_grid(240, 320))
     wrong = check_sphere(camera, np.array([0.6, 0.5, 1.3]), 0.35, xy)
     assert wrong.sum() < 100  # only a thin band of border pixels
@@ -184,7 +194,9 @@ def test_distorted_body_matches_ray_casting(silhouettes_dir):
     rig = calib.load_opencv_rig(silhouettes_dir / "infomcv_voxel_4cam")
     positions, names = tpose(offset=(0.5, 0.4, 0.0))
     silhouettes = render.render_silhouettes(rig, positions, names)
-    check_against_ray_casting(rig, body.body_mesh(positions, names), silhouettes, np.random.default_rng(1), distorted_ray_directions)
+    check_against_ray_casting(
+        rig, body.body_mesh(positions, names), silhouettes, np.random.default_rng(1), distorted_ray_directions
+    )
 
 
 def test_real_cmu_frame(cmu_dir):
@@ -219,8 +231,17 @@ def test_random_convex_parts_match_ray_casting():
     cameras = []
     for k in range(3):
         direction = Rotation.random(random_state=k).apply([1.0, 0, 0])
-        cameras.append(cam.look_at_camera(3.0 * direction, (0.0, 0.0, 0.0), up=(0.3, 0.2, 1.0), width=200, height=160,
-                                          focal_px=150.0, name=f"r{k}"))
+        cameras.append(
+            cam.look_at_camera(
+                3.0 * direction,
+                (0.0, 0.0, 0.0),
+                up=(0.3, 0.2, 1.0),
+                width=200,
+                height=160,
+                focal_px=150.0,
+                name=f"r{k}",
+            )
+        )
     rig = cam.Rig(tuple(cameras))
     silhouettes = render.render_parts(rig, parts)
     check_against_ray_casting(rig, mesh, silhouettes, rng)

@@ -39,8 +39,18 @@ LABEL_TOL = 0.10  # m
 # Issue 6: returned joints keep the template's bone lengths.
 BONE_LENGTH_TOL = 1e-3  # m
 # Every status pipeline.py's module docstring documents (the labelling ones are match.STATUSES).
-DOCUMENTED_STATUSES = ("ok", "empty", "outside_grid", "extra_volume", "too_many_nodes", "invalid_graph",
-                       "too_few_end_nodes", "too_many_end_nodes", "rejected", "fit_failed")
+DOCUMENTED_STATUSES = (
+    "ok",
+    "empty",
+    "outside_grid",
+    "extra_volume",
+    "too_many_nodes",
+    "invalid_graph",
+    "too_few_end_nodes",
+    "too_many_end_nodes",
+    "rejected",
+    "fit_failed",
+)
 ENDS = [JOINT_INDEX[j] for j in END_JOINTS]
 HEAD = JOINT_INDEX["Head"]
 FEET = [JOINT_INDEX["FootL"], JOINT_INDEX["FootR"]]
@@ -160,13 +170,25 @@ def test_raised_hands_give_joints_and_switch_the_head_hypothesis(scene, pose):
     assert np.all(errors(result, truth, FEET) < LABEL_TOL)
 
 
-@pytest.mark.parametrize("pose", [
-    "goal_post", "forearms_over_head",
-    pytest.param("hands_on_the_head", marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-        "the hands resting on the head merge with it: no end node lies within 26 cm of the head, and "
-        "the end node by the forward-pointing left elbow (10 cm from it, 26 cm from the head) is "
-        "labelled Head; status stays 'ok'"))),
-])
+@pytest.mark.parametrize(
+    "pose",
+    [
+        "goal_post",
+        "forearms_over_head",
+        pytest.param(
+            "hands_on_the_head",
+            marks=pytest.mark.xfail(
+                strict=True,
+                raises=AssertionError,
+                reason=(
+                    "the hands resting on the head merge with it: no end node lies within 26 cm of the head, and "
+                    "the end node by the forward-pointing left elbow (10 cm from it, 26 cm from the head) is "
+                    "labelled Head; status stays 'ok'"
+                ),
+            ),
+        ),
+    ],
+)
 def test_raised_hands_head_and_hands_are_labelled(scene, pose):
     points, result = _raised(scene, pose)
     truth = scene.truth(points)
@@ -177,8 +199,13 @@ def test_raised_hands_head_and_hands_are_labelled(scene, pose):
 def _two_people(scene, dx):
     other = scene.points.copy()
     other[:, 0] += dx
-    return scene.estimate(("two", dx), lambda: render.render_silhouettes(scene.rig, scene.points, scene.names)
-                          | render.render_silhouettes(scene.rig, other, scene.names))
+    return scene.estimate(
+        ("two", dx),
+        lambda: (
+            render.render_silhouettes(scene.rig, scene.points, scene.names)
+            | render.render_silhouettes(scene.rig, other, scene.names)
+        ),
+    )
 
 
 def test_second_person_in_the_capture_area_is_extra_volume(scene):
@@ -189,7 +216,9 @@ def test_second_person_in_the_capture_area_is_extra_volume(scene):
     result = _two_people(scene, 1.5)
     truth = scene.truth(scene.points)
     capture = scene.estimator.carver.capture
-    assert capture.origin[0] + capture.extent[0] > scene.points[0, 0] + 1.5 + 0.2  # the second body is (nearly all) in it
+    assert (
+        capture.origin[0] + capture.extent[0] > scene.points[0, 0] + 1.5 + 0.2
+    )  # the second body is (nearly all) in it
     check_frame(result, scene.template)
     assert result.status == "extra_volume"
     assert np.all(errors(result, truth, ENDS) < LABEL_TOL)
@@ -208,8 +237,10 @@ def test_second_person_outside_the_capture_area_is_ignored(scene):
 def test_object_hanging_above_the_grid_is_extra_volume(scene):
     """A lamp above the head (2.20-2.35 m, above the 1.92 m fine grid plus one coarse block, inside
     the 2.4 m capture area): ``extra_volume``, the lamp left out, the person complete."""
-    lamp = box((-0.2 + scene.points[0, 0], -0.2 + scene.points[0, 1], 2.20),
-               (0.2 + scene.points[0, 0], 0.2 + scene.points[0, 1], 2.35))
+    lamp = box(
+        (-0.2 + scene.points[0, 0], -0.2 + scene.points[0, 1], 2.20),
+        (0.2 + scene.points[0, 0], 0.2 + scene.points[0, 1], 2.35),
+    )
     result = scene.estimate("lamp", lambda: render.render_parts(scene.rig, scene.parts(scene.points) + [lamp]))
     truth = scene.truth(scene.points)
     check_frame(result, scene.template)
@@ -262,15 +293,34 @@ def test_box_attached_to_the_body_gives_a_status_and_exact_bone_lengths(scene, n
     assert errors(result, scene.truth(scene.points), [HEAD])[0] < LABEL_TOL
 
 
-@pytest.mark.parametrize("name", [
-    "backpack",
-    pytest.param("box_against_the_left_leg", marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-        "a box corner on the floor becomes an end node and is labelled FootR, the right foot FootL, and the "
-        "hands are swapped (58 cm off each); status stays 'ok'"))),
-    pytest.param("chair_seat_behind_the_legs", marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-        "the left foot, stepping back under the seat, merges with it: the fitted left foot is 53 cm "
-        "off; status stays 'ok'"))),
-])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "backpack",
+        pytest.param(
+            "box_against_the_left_leg",
+            marks=pytest.mark.xfail(
+                strict=True,
+                raises=AssertionError,
+                reason=(
+                    "a box corner on the floor becomes an end node and is labelled FootR, the right foot FootL, and the "
+                    "hands are swapped (58 cm off each); status stays 'ok'"
+                ),
+            ),
+        ),
+        pytest.param(
+            "chair_seat_behind_the_legs",
+            marks=pytest.mark.xfail(
+                strict=True,
+                raises=AssertionError,
+                reason=(
+                    "the left foot, stepping back under the seat, merges with it: the fitted left foot is 53 cm "
+                    "off; status stays 'ok'"
+                ),
+            ),
+        ),
+    ],
+)
 def test_box_attached_to_the_body_keeps_the_end_joints(scene, name):
     _, result = _attached(scene, name)
     assert np.all(errors(result, scene.truth(scene.points), ENDS) < LABEL_TOL)
@@ -350,7 +400,7 @@ def test_person_larger_than_the_paper_grid_is_carved_whole_on_the_fallback_grid(
     offset = np.rint((np.asarray(cut.grid.origin) - np.asarray(result.grid.origin)) / 0.015).astype(int)
     assert np.all(offset >= 0) and np.all(offset + np.array(cut.grid.shape) <= np.array(result.grid.shape)), offset
     x, y, z = offset
-    inside = occupancy[x:x + 96, y:y + 96, z:z + 128]
+    inside = occupancy[x : x + 96, y : y + 96, z : z + 128]
     np.testing.assert_array_equal(inside, cut.occupancy)
     assert occupancy.sum() > cut.occupancy.sum()
     # The labelled end nodes (the fit keeps the template's bone lengths, which the scaled body's are not).
@@ -363,8 +413,9 @@ def test_person_larger_than_the_fallback_grid_is_outside_grid(scene):
     """Scaled to 2.3 m the body is taller than the fallback grid too (2.16 m): ``outside_grid``, on
     the fallback grid, and the frame goes on."""
     points = _larger(scene, "taller_than_the_grid", scale=1.32)
-    result = scene.estimate(("large", "taller_than_the_fallback"),
-                            lambda: render.render_silhouettes(scene.rig, points, scene.names))
+    result = scene.estimate(
+        ("large", "taller_than_the_fallback"), lambda: render.render_silhouettes(scene.rig, points, scene.names)
+    )
     check_frame(result, scene.template)
     assert result.status == "outside_grid" and result.carve_status == "outside_grid"
     assert result.grid.shape == pipeline.FALLBACK_GRID_SHAPE
@@ -401,10 +452,15 @@ def test_person_just_outside_the_capture_area_is_empty_although_every_camera_see
     assert result.status == "empty" and result.joints is None
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "moved 2.1 m to the side the body is seen whole by all ten cameras but lies just outside the "
-    "capture area (carve.capture_grid keeps floor points every camera sees up to 2.4 m), so the "
-    "coarse carve is empty and the frame is 'empty' with no joints instead of being estimated"))
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason=(
+        "moved 2.1 m to the side the body is seen whole by all ten cameras but lies just outside the "
+        "capture area (carve.capture_grid keeps floor points every camera sees up to 2.4 m), so the "
+        "coarse carve is empty and the frame is 'empty' with no joints instead of being estimated"
+    ),
+)
 def test_person_just_outside_the_capture_area_but_seen_by_every_camera_is_estimated(scene):
     points, result = _shifted(scene, 2.1)
     assert result.status != "empty" and result.joints is not None
@@ -434,8 +490,19 @@ def test_plain_walk_frame_status_and_ends(scene):
 
 
 def _run_args(out):
-    return ["run", str(REPO / "configs" / "demo.yaml"), "--set", "report_timing=false", "--set", "data.max_frames=6",
-            "--workers", "1", "--quiet", "--out", str(out)]
+    return [
+        "run",
+        str(REPO / "configs" / "demo.yaml"),
+        "--set",
+        "report_timing=false",
+        "--set",
+        "data.max_frames=6",
+        "--workers",
+        "1",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
 
 
 def _frames_without_times(path):
@@ -456,14 +523,17 @@ def test_demo_config_runs_are_byte_identical(tmp_path):
     assert main(_run_args(first)) == 0
     env = dict(os.environ, PYTHONHASHSEED="12345")
     code = "import sys; from jaxskel.cli import main; sys.exit(main(sys.argv[1:]))"
-    done = subprocess.run([sys.executable, "-c", code, *_run_args(second)], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-c", code, *_run_args(second)], cwd=REPO, env=env, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     for name in ("metrics.json", "table1.md", "table1.csv", "errors.txt"):
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
     metrics = json.loads((first / "metrics.json").read_text())
     assert metrics["sequences"]["builtin"]["evaluated"] == 6
-    assert _frames_without_times(first / "frames" / "builtin.csv") == _frames_without_times(second / "frames" / "builtin.csv")
+    assert _frames_without_times(first / "frames" / "builtin.csv") == _frames_without_times(
+        second / "frames" / "builtin.csv"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -480,11 +550,21 @@ def _small_rig(rng, centre):
     cameras = []
     for k in range(N_CAMERAS):
         azimuth, elevation = rng.uniform(0, 2 * np.pi), rng.uniform(-0.3, 0.8)
-        eye = centre + rng.uniform(1.5, 2.5) * np.array([np.cos(azimuth) * np.cos(elevation),
-                                                         np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        eye = centre + rng.uniform(1.5, 2.5) * np.array(
+            [np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)]
+        )
         dist = (rng.uniform(-0.2, 0.2), rng.uniform(-0.05, 0.05), 0.0, 0.0, 0.0)
-        cameras.append(look_at_camera(eye, centre + rng.normal(scale=0.05, size=3), width=CARVE_IMAGE[1],
-                                      height=CARVE_IMAGE[0], fov_deg=rng.uniform(30, 45), name=f"p{k}", dist=dist))
+        cameras.append(
+            look_at_camera(
+                eye,
+                centre + rng.normal(scale=0.05, size=3),
+                width=CARVE_IMAGE[1],
+                height=CARVE_IMAGE[0],
+                fov_deg=rng.uniform(30, 45),
+                name=f"p{k}",
+                dist=dist,
+            )
+        )
     return Rig(tuple(cameras))
 
 
@@ -511,8 +591,10 @@ def test_carving_is_monotone_in_the_silhouettes(seed, min_views, removed):
     larger = core | _blobs(rng, CARVE_IMAGE, 0.5)
     smaller = larger & ~_blobs(rng, CARVE_IMAGE, 1.0 - removed)
     assert not np.any(smaller & ~larger)
-    for hull in (lambda s: np.asarray(carve.carve_hull(s, rig, grid, min_views=min_views)),
-                 lambda s: carve.carve_hull_numpy(s, rig, grid, min_views=min_views)):
+    for hull in (
+        lambda s: np.asarray(carve.carve_hull(s, rig, grid, min_views=min_views)),
+        lambda s: carve.carve_hull_numpy(s, rig, grid, min_views=min_views),
+    ):
         big, small = hull(larger), hull(smaller)
         assert big.any()
         assert not np.any(small & ~big), int((small & ~big).sum())
@@ -598,9 +680,16 @@ def bench_scoop():
 
 
 @settings(max_examples=6, deadline=None, derandomize=True)
-@given(pose=st.sampled_from(["t", "walk", "loop"]), yaw=st.floats(0.0, 2 * np.pi), thicken=st.floats(0.0, 0.03),
-       holes=st.floats(0.0, 0.3), seed=st.integers(0, 2**31 - 1))
-def test_labels_are_distinct_end_nodes_on_scooped_bodies(adult_descriptors, bench_scoop, pose, yaw, thicken, holes, seed):
+@given(
+    pose=st.sampled_from(["t", "walk", "loop"]),
+    yaw=st.floats(0.0, 2 * np.pi),
+    thicken=st.floats(0.0, 0.03),
+    holes=st.floats(0.0, 0.3),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_labels_are_distinct_end_nodes_on_scooped_bodies(
+    adult_descriptors, bench_scoop, pose, yaw, thicken, holes, seed
+):
     """Synthetic voxel bodies (jaxskel/bench/scoop.py), turned and thickened at random, with a
     fraction ``holes`` of their surface voxels removed, scooped and pruned as the pipeline does."""
     import dataclasses
@@ -645,10 +734,17 @@ def builtin_template() -> Template:
 
 
 @settings(max_examples=10, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**31 - 1), limb_angle=st.floats(0.0, 1.2), init_angle=st.floats(0.0, 0.6),
-       label_noise=st.floats(0.0, 0.05), missing=st.integers(0, 127), girdle=st.sampled_from([0.0, 1.0]))
-def test_fitted_bone_lengths_are_the_templates(builtin_template, seed, limb_angle, init_angle, label_noise, missing,
-                                               girdle):
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    limb_angle=st.floats(0.0, 1.2),
+    init_angle=st.floats(0.0, 0.6),
+    label_noise=st.floats(0.0, 0.05),
+    missing=st.integers(0, 127),
+    girdle=st.sampled_from([0.0, 1.0]),
+)
+def test_fitted_bone_lengths_are_the_templates(
+    builtin_template, seed, limb_angle, init_angle, label_noise, missing, girdle
+):
     """A known pose (the template's rest pose with every bone turned by up to ``limb_angle`` rad),
     its sampled graph, noisy labels (up to ``label_noise`` m per axis, a random subset missing) and
     an initial pose turned again by up to ``init_angle`` rad per bone: the fitted bones have the
@@ -662,11 +758,14 @@ def test_fitted_bone_lengths_are_the_templates(builtin_template, seed, limb_angl
     mask = np.array([(missing >> k) & 1 == 0 for k in range(len(LABELLED_JOINTS))])
     labelled = np.where(mask[:, None], sg.labelled + rng.uniform(-label_noise, label_noise, sg.labelled.shape), 0.0)
     init = _turned(pose, rng.normal(size=(len(BONES), 3)) * init_angle / 2, rng.normal(0, 0.03, 3))
-    result = fit.fit_skeleton(sg.graph, template, init, labelled.astype(np.float32), mask,
-                              fit.FitParams(girdle_prior_weight=girdle))
+    result = fit.fit_skeleton(
+        sg.graph, template, init, labelled.astype(np.float32), mask, fit.FitParams(girdle_prior_weight=girdle)
+    )
     joints = np.asarray(result.joints, np.float64)
     assert np.all(np.isfinite(joints))
     np.testing.assert_allclose(bone_lengths(joints), template.bone_lengths, atol=BONE_LENGTH_TOL)
     # the pipeline's own initialisation from the same labels keeps them too
-    start = np.asarray(fit_init.init_joints_from_labels(labelled.astype(np.float32), template, sg.graph, mask), np.float64)
+    start = np.asarray(
+        fit_init.init_joints_from_labels(labelled.astype(np.float32), template, sg.graph, mask), np.float64
+    )
     np.testing.assert_allclose(bone_lengths(start), template.bone_lengths, atol=BONE_LENGTH_TOL)

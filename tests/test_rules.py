@@ -28,7 +28,9 @@ def test_chest_axis_is_the_long_axis_of_the_chest(angle):
     # voxel centres of a chest 0.36 m wide and 0.20 m deep, from the neck 0.40 m down, turned by
     # ``angle`` about z, around a neck at (1, 2, 1.5)
     step = 0.015
-    x, y, z = np.meshgrid(np.arange(-0.18, 0.18, step), np.arange(-0.10, 0.10, step), np.arange(1.1, 1.5, step), indexing="ij")
+    x, y, z = np.meshgrid(
+        np.arange(-0.18, 0.18, step), np.arange(-0.10, 0.10, step), np.arange(1.1, 1.5, step), indexing="ij"
+    )
     c, s = np.cos(angle), np.sin(angle)
     neck = np.array([1.0, 2.0, 1.5])
     points = np.stack([c * x - s * y, s * x + c * y, z], -1).reshape(-1, 3) + [neck[0], neck[1], 0.0]
@@ -102,25 +104,34 @@ def test_elbow_ignores_stubs_that_are_not_its_own():
     joints, upper, fore = _arm_pose(template)
     elbow = joints[JOINT_INDEX["ElbowL"]]
     shoulder, hand = joints[JOINT_INDEX["ShoulderL"]], joints[JOINT_INDEX["HandL"]]
-    centre = shoulder + np.dot(elbow - shoulder, hand - shoulder) / np.dot(hand - shoulder, hand - shoulder) * (hand - shoulder)
+    centre = shoulder + np.dot(elbow - shoulder, hand - shoulder) / np.dot(hand - shoulder, hand - shoulder) * (
+        hand - shoulder
+    )
     turned = centre + np.linalg.norm(elbow - centre) * np.array([0.0, -1.0, 0.0])  # on the circle, towards -y
     # 8 cm too far from the shoulder: outside the default tolerance of 6 cm, inside one of 10 cm.
     far = turned + 0.08 * (turned - shoulder) / np.linalg.norm(turned - shoulder)
     np.testing.assert_array_equal(rules.elbows_from_stubs(joints, template, far[None]), joints)
-    assert not np.array_equal(rules.elbows_from_stubs(joints, template, far[None], rules.ElbowParams(tolerance=0.1)), joints)
+    assert not np.array_equal(
+        rules.elbows_from_stubs(joints, template, far[None], rules.ElbowParams(tolerance=0.1)), joints
+    )
     # Nearer the other shoulder (a bump on the chest): with any tolerance and reach, only a side
     # margin of 0 lets it move the elbow.
     chest = joints[JOINT_INDEX["ShoulderR"]] + np.array([0.1, -0.2, -0.1])
     loose = {"tolerance": 10.0, "reach": 10.0}
-    np.testing.assert_array_equal(rules.elbows_from_stubs(joints, template, chest[None], rules.ElbowParams(**loose)), joints)
+    np.testing.assert_array_equal(
+        rules.elbows_from_stubs(joints, template, chest[None], rules.ElbowParams(**loose)), joints
+    )
     assert not np.array_equal(
-        rules.elbows_from_stubs(joints, template, chest[None], rules.ElbowParams(side_margin=0.0, **loose)), joints)
+        rules.elbows_from_stubs(joints, template, chest[None], rules.ElbowParams(side_margin=0.0, **loose)), joints
+    )
     # Farther than ``reach`` from the circle: 15 cm out from the axis, on the circle's plane.
     centre_far = centre + (turned - centre) * (1.0 + 0.15 / np.linalg.norm(turned - centre))
     wide = rules.ElbowParams(tolerance=10.0)
     np.testing.assert_array_equal(rules.elbows_from_stubs(joints, template, centre_far[None], wide), joints)
     # A stub it accepts, with the rule off (tolerance 0), and no stubs at all: unchanged.
-    np.testing.assert_allclose(rules.elbows_from_stubs(joints, template, turned[None])[JOINT_INDEX["ElbowL"]], turned, atol=1e-9)
+    np.testing.assert_allclose(
+        rules.elbows_from_stubs(joints, template, turned[None])[JOINT_INDEX["ElbowL"]], turned, atol=1e-9
+    )
     off = rules.ElbowParams(tolerance=0.0)
     np.testing.assert_array_equal(rules.elbows_from_stubs(joints, template, turned[None], off), joints)
     np.testing.assert_array_equal(rules.elbows_from_stubs(joints, template, np.zeros((0, 3))), joints)
@@ -130,8 +141,19 @@ def test_elbow_ignores_stubs_that_are_not_its_own():
 
 def test_pruned_ends_are_the_end_nodes_pruning_removed():
     # A trunk from the root with two long arms and a 3 cm bump: pruning removes the bump alone.
-    positions = np.array([[0, 0, 1.7], [0, 0, 1.4], [0.4, 0, 1.4], [-0.4, 0, 1.4], [0, 0, 0.9],
-                          [0.2, 0, 0.0], [-0.2, 0, 0.0], [0, 0.03, 1.4]], dtype=float)
+    positions = np.array(
+        [
+            [0, 0, 1.7],
+            [0, 0, 1.4],
+            [0.4, 0, 1.4],
+            [-0.4, 0, 1.4],
+            [0, 0, 0.9],
+            [0.2, 0, 0.0],
+            [-0.2, 0, 0.0],
+            [0, 0.03, 1.4],
+        ],
+        dtype=float,
+    )
     parent = np.array([-1, 0, 1, 1, 1, 4, 4, 1])
     graph = SkeletalGraph(positions, parent, np.full(8, 0.05), np.zeros((0, 3), int), np.zeros(0, int))
     pruned = prune_graph(graph, min_end_nodes=0)
@@ -149,13 +171,16 @@ def test_chest_axis_off_gives_no_axis(walk):
     assert off.dtype == np.float32
 
 
-@pytest.mark.parametrize("bad, match", [
-    ({"slab": (0.3, 0.1)}, "ChestParams.slab"),
-    ({"radius": 0.0}, "ChestParams.radius"),
-    ({"min_voxels": 2}, "ChestParams.min_voxels"),
-    ({"min_elongation": 0.5}, "ChestParams.min_elongation"),
-    ({"enabled": 1}, "enabled"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"slab": (0.3, 0.1)}, "ChestParams.slab"),
+        ({"radius": 0.0}, "ChestParams.radius"),
+        ({"min_voxels": 2}, "ChestParams.min_voxels"),
+        ({"min_elongation": 0.5}, "ChestParams.min_elongation"),
+        ({"enabled": 1}, "enabled"),
+    ],
+)
 def test_chest_params_name_a_bad_value(bad, match):
     with pytest.raises((InputError, TypeCheckError), match=match):
         rules.ChestParams(**bad)

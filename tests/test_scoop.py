@@ -8,7 +8,6 @@ from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
-
 from skimage.measure import euler_number
 
 from jaxskel.bench import scoop as bench
@@ -58,7 +57,7 @@ def _capsule(occ, a, b, radius):
     ab = b - a
     t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1) if ab @ ab > 0 else np.zeros(p.shape[:-1])  # a == b: a ball
     d = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
-    occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= d <= radius
+    occ[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] |= d <= radius
 
 
 def _is_tree(g):
@@ -125,7 +124,9 @@ def test_a_bent_head_is_rooted_at_its_crown_not_the_highest_voxel(block, tilt):
     _capsule(occ, neck, centre, 3)  # neck
     _capsule(occ, centre, centre, r)  # head
     crown = GRID.index_to_world(centre + r * direction)
-    highest = GRID.index_to_world(np.array(np.unravel_index(np.flatnonzero(occ)[np.argmax(occ.nonzero()[2])], occ.shape)))
+    highest = GRID.index_to_world(
+        np.array(np.unravel_index(np.flatnonzero(occ)[np.argmax(occ.nonzero()[2])], occ.shape))
+    )
     assert np.linalg.norm(highest - crown) == pytest.approx(2 * r * VOX * np.sin(t / 2), abs=1.5 * VOX)
     res = scoop_skeleton(occ, GRID, ScoopParams(block=block))
     g = res.graph
@@ -162,7 +163,9 @@ def test_synthetic_body_gives_five_end_nodes_at_head_hands_feet(pose, yaw):
     d = _nearest(g.positions[ends], list(landmarks.values()))
     assert np.all(d <= BODY_TIP_TOL), dict(zip(landmarks, d))
     # one end node per landmark
-    owner = np.argmin(np.linalg.norm(g.positions[ends][:, None] - np.array(list(landmarks.values()))[None], axis=-1), axis=0)
+    owner = np.argmin(
+        np.linalg.norm(g.positions[ends][:, None] - np.array(list(landmarks.values()))[None], axis=-1), axis=0
+    )
     assert len(set(owner.tolist())) == 5
     assert _is_tree(g)
 
@@ -315,8 +318,15 @@ def test_place_head_moves_only_a_head_labelled_away_from_the_root():
     graph, top = head_remnant()
 
     def labels(head):
-        return Labels(nodes=np.array([head, -1, -1, -1, -1, 2, 1]), end_nodes=np.array([0, 3]), spurious=np.zeros(0, np.int64),
-                      cost_matrix=np.zeros((2, 5)), match_costs=np.zeros(5), status="too_few_end_nodes", num_end_nodes=2)
+        return Labels(
+            nodes=np.array([head, -1, -1, -1, -1, 2, 1]),
+            end_nodes=np.array([0, 3]),
+            spurious=np.zeros(0, np.int64),
+            cost_matrix=np.zeros((2, 5)),
+            match_costs=np.zeros(5),
+            status="too_few_end_nodes",
+            num_end_nodes=2,
+        )
 
     placed = place_head(graph, labels(3), GRID, 0.16)
     assert np.linalg.norm(placed.positions[3] - GRID.index_to_world(top)) < 0.5 * VOX
@@ -501,7 +511,9 @@ def test_invariants_on_random_blobs(seed, block, density):
     noise = ndimage.gaussian_filter(rng.random((24, 24, 24)), 1.5)
     occ = np.zeros(GRID.shape, bool)
     corner = rng.integers(0, [72, 72, 104])
-    occ[corner[0]:corner[0] + 24, corner[1]:corner[1] + 24, corner[2]:corner[2] + 24] = noise > np.quantile(noise, 1 - density)
+    occ[corner[0] : corner[0] + 24, corner[1] : corner[1] + 24, corner[2] : corner[2] + 24] = noise > np.quantile(
+        noise, 1 - density
+    )
     res = scoop_skeleton(occ, GRID, ScoopParams(block=block))
     g = res.graph
     labels, n = ndimage.label(occ, np.ones((3, 3, 3)))

@@ -91,5 +91,7 @@ def test_interior_and_sides_returns_its_typed_result():
     result = sides.interior_and_sides(graph, geo, td, assign)
     assert isinstance(result, sides.SideLabels)
     assert np.asarray(result.swaps).tolist() == [True, True]
-    assert [int(n) for n in np.asarray(result.nodes)[:5]] == [truth[j] for j in ("Head", "HandL", "HandR", "FootL", "FootR")]
+    assert [int(n) for n in np.asarray(result.nodes)[:5]] == [
+        truth[j] for j in ("Head", "HandL", "HandR", "FootL", "FootR")
+    ]
     np.testing.assert_allclose(np.linalg.norm(np.asarray(result.left_axis)), 1.0, atol=1e-5)

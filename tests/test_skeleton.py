@@ -9,8 +9,16 @@ from scipy.sparse.csgraph import shortest_path
 from jaxskel import builtin, mocap
 from jaxskel.errors import InputError
 from jaxskel.skeleton import (
-    BONES, CMU_JOINT_MAP, JOINT_INDEX, JOINTS, MIRROR, Template, cmu_joint_indices, cmu_joints,
-    template_from_asf, template_from_positions,
+    BONES,
+    CMU_JOINT_MAP,
+    JOINT_INDEX,
+    JOINTS,
+    MIRROR,
+    Template,
+    cmu_joint_indices,
+    cmu_joints,
+    template_from_asf,
+    template_from_positions,
 )
 
 BONE_LENGTH_TOL = 1e-6  # m, as for the ASF bones themselves
@@ -20,7 +28,9 @@ CHAIN_VARIES = 1e-4  # m
 
 
 def _subject_skeletons(cmu_dir):
-    return {asf.stem: mocap.read_asf(asf) for asf in sorted(cmu_dir.glob("*/*.asf"))} | {"builtin": builtin.builtin_skeleton()}
+    return {asf.stem: mocap.read_asf(asf) for asf in sorted(cmu_dir.glob("*/*.asf"))} | {
+        "builtin": builtin.builtin_skeleton()
+    }
 
 
 def _chain(skeleton, parent_point: str, child_point: str) -> list[str]:
@@ -76,6 +86,7 @@ def test_template_from_asf_has_the_asf_bone_lengths(cmu_dir):
     for name, skeleton in _subject_skeletons(cmu_dir).items():
         template = template_from_asf(skeleton)
         assert isinstance(template, Template) and template.name == skeleton.name
+
         # Independently: in the zero pose every rotation is the identity, so a tip is the root
         # position plus the sum of length * direction along its chain.
         def zero_pose(point):
@@ -83,6 +94,7 @@ def test_template_from_asf_has_the_asf_bone_lengths(cmu_dir):
                 return np.array(skeleton.root_position)
             bone = skeleton.bone(point)
             return zero_pose(bone.parent) + bone.length * np.array(bone.direction)
+
         for (p, c), length in zip(BONES, template.bone_lengths):
             expected = np.linalg.norm(zero_pose(CMU_JOINT_MAP[JOINTS[c]]) - zero_pose(CMU_JOINT_MAP[JOINTS[p]]))
             assert length == pytest.approx(expected, abs=1e-12), (name, JOINTS[p], JOINTS[c])
@@ -107,8 +119,16 @@ def test_template_bones_over_the_frames(cmu_dir):
     and foot: tibia, foot), so their length changes with the pose; it can never exceed the chain's
     total length. The fitter treats them as rigid: that is the template's approximation.
     """
-    rigid = {("Pelvis", "HipL"), ("Pelvis", "HipR"), ("Neck", "ShoulderL"), ("Neck", "ShoulderR"),
-             ("ShoulderL", "ElbowL"), ("ShoulderR", "ElbowR"), ("HipL", "KneeL"), ("HipR", "KneeR")}
+    rigid = {
+        ("Pelvis", "HipL"),
+        ("Pelvis", "HipR"),
+        ("Neck", "ShoulderL"),
+        ("Neck", "ShoulderR"),
+        ("ShoulderL", "ElbowL"),
+        ("ShoulderR", "ElbowR"),
+        ("HipL", "KneeL"),
+        ("HipR", "KneeR"),
+    }
     for trial in ("02_01", "13_29", "16_11"):
         skeleton, motion = mocap.load_cmu_trial(cmu_dir, trial)
         positions, names = mocap.forward_kinematics(skeleton, motion)
@@ -139,9 +159,17 @@ def test_symmetric_template_mirrors_the_left_side():
     from jaxskel.errors import InputError
     from jaxskel.skeleton import symmetric_template
 
-    left = {"Head": (0, 0, 1.7), "Neck": (0, 0, 1.5), "Pelvis": (0, 0, 1.0), "ShoulderL": (0.2, 0, 1.45),
-            "ElbowL": (0.25, 0, 1.2), "HandL": (0.28, 0, 0.95), "HipL": (0.1, 0, 0.95), "KneeL": (0.1, 0.02, 0.5),
-            "FootL": (0.1, 0, 0.08)}
+    left = {
+        "Head": (0, 0, 1.7),
+        "Neck": (0, 0, 1.5),
+        "Pelvis": (0, 0, 1.0),
+        "ShoulderL": (0.2, 0, 1.45),
+        "ElbowL": (0.25, 0, 1.2),
+        "HandL": (0.28, 0, 0.95),
+        "HipL": (0.1, 0, 0.95),
+        "KneeL": (0.1, 0.02, 0.5),
+        "FootL": (0.1, 0, 0.08),
+    }
     t = symmetric_template(left)
     for joint in ("ShoulderL", "ElbowL", "HandL", "HipL", "KneeL", "FootL"):
         x, y, z = left[joint]
@@ -151,8 +179,8 @@ def test_symmetric_template_mirrors_the_left_side():
 
 
 def test_random_pose_keeps_bone_lengths_and_turns_within_the_ranges():
-    from jaxskel.skeleton import BONES, random_pose, template_from_asf
     from jaxskel.builtin import builtin_skeleton
+    from jaxskel.skeleton import BONES, random_pose, template_from_asf
 
     template = template_from_asf(builtin_skeleton())
     rest = template.rest_positions
@@ -160,7 +188,9 @@ def test_random_pose_keeps_bone_lengths_and_turns_within_the_ranges():
     for _ in range(20):
         pose = random_pose(rng, template, limb_angle=(0.2, 0.6))
         parent, child = np.array(BONES).T
-        np.testing.assert_allclose(np.linalg.norm(pose[child] - pose[parent], axis=1), template.bone_lengths, rtol=1e-12)
+        np.testing.assert_allclose(
+            np.linalg.norm(pose[child] - pose[parent], axis=1), template.bone_lengths, rtol=1e-12
+        )
         assert abs(pose[JOINT_INDEX["Pelvis"], 2] - rest[JOINT_INDEX["Pelvis"], 2]) < 1e-12  # moved on the floor only
     # no turns and no shift: a rigid rotation about the vertical through the pelvis
     pose = random_pose(rng, template, limb_angle=(0.0, 0.0), torso_angle=(0.0, 0.0), floor_shift=0.0)

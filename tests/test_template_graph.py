@@ -26,8 +26,15 @@ def test_template_descriptors_follow_the_template_geodesics():
     np.testing.assert_allclose(np.asarray(td.interior)[0], geo[JOINT_INDEX["Neck"], ends], atol=1e-6)
     np.testing.assert_allclose(np.asarray(td.interior)[1], geo[JOINT_INDEX["Pelvis"], ends], atol=1e-6)
     shifted = template_graph.template_descriptors(template, head_offset=0.1, foot_offset=0.05, paths="bones")
-    expected = geo[np.ix_(ends, ends)] + np.array([[0, .1, .1, .15, .15], [.1, 0, 0, .05, .05], [.1, 0, 0, .05, .05],
-                                                   [.15, .05, .05, 0, .1], [.15, .05, .05, .1, 0]])
+    expected = geo[np.ix_(ends, ends)] + np.array(
+        [
+            [0, 0.1, 0.1, 0.15, 0.15],
+            [0.1, 0, 0, 0.05, 0.05],
+            [0.1, 0, 0, 0.05, 0.05],
+            [0.15, 0.05, 0.05, 0, 0.1],
+            [0.15, 0.05, 0.05, 0.1, 0],
+        ]
+    )
     np.testing.assert_allclose(np.asarray(shifted.distances), expected, atol=1e-6)
 
 

@@ -34,11 +34,15 @@ def test_limit_cpus_in_a_fresh_process():
     """Before JAX starts, the process is restricted to the first CPU of its own set, and JAX then
     computes on it; the command line's --cpus does the same."""
     first = min(os.sched_getaffinity(0))
-    code = ("import os; from jaxskel import threads; import jax.numpy as jnp; "
-            "print(threads.limit_cpus(1), sorted(os.sched_getaffinity(0)), float(jnp.arange(4.0).sum()))")
+    code = (
+        "import os; from jaxskel import threads; import jax.numpy as jnp; "
+        "print(threads.limit_cpus(1), sorted(os.sched_getaffinity(0)), float(jnp.arange(4.0).sum()))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")[0]
     assert out == f"({first},) [{first}] 6.0"
-    refused = subprocess.run([sys.executable, "-m", "jaxskel.cli", "--cpus", "0", "bench"], capture_output=True, text=True)
+    refused = subprocess.run(
+        [sys.executable, "-m", "jaxskel.cli", "--cpus", "0", "bench"], capture_output=True, text=True
+    )
     assert refused.returncode == 2 and "whole number of CPUs" in refused.stderr
 
 

@@ -32,8 +32,10 @@ def check_stages(stages) -> list[str]:
     :class:`~jaxskel.errors.InputError` naming it and the valid ones, raised before any work."""
     unknown = [s for s in stages or () if s not in STAGES]
     if unknown:
-        raise InputError(f"bench --stages: unknown stage{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
-                         f"(valid: {', '.join(STAGES)})")
+        raise InputError(
+            f"bench --stages: unknown stage{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
+            f"(valid: {', '.join(STAGES)})"
+        )
     return [s for s in STAGES if not stages or s in stages]
 
 
@@ -54,9 +56,14 @@ def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
     from jaxskel import threads
 
     # The CPUs the process may use size XLA's CPU thread pool (``jaxskel --cpus N bench``).
-    report = {"device": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-              "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}", "cpus": list(threads.available_cpus()),
-              "quick": quick, "stages": {}}
+    report = {
+        "device": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",
+        "cpus": list(threads.available_cpus()),
+        "quick": quick,
+        "stages": {},
+    }
     for stage in chosen:
         start = time.perf_counter()
         print(f"bench {stage} ...", flush=True)

@@ -61,7 +61,9 @@ def _single_and_batched(frames, carver, rounds: int) -> dict:
             carve.carve_batch(batch, carver)
             times["batched"].append((time.perf_counter() - wall) / len(batch))
             times["batched_cpu"].append((time.process_time() - cpu) / len(batch))
-    return {k: 1e3 * statistics.median(v) for k, v in times.items()} | {"samples": {k: len(times[k]) for k in ("single", "batched")}}
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()} | {
+        "samples": {k: len(times[k]) for k in ("single", "batched")}
+    }
 
 
 def _fixed_grid(frames, carver, origin, repeats: int) -> dict:
@@ -92,10 +94,17 @@ def _numpy_peer(frames, rig, carver, results, repeats: int) -> dict:
         differ = int((peer != result.occupancy).sum())
         assert differ <= 1e-3 * peer.size, f"carve_frame and the NumPy peer differ in {differ} voxels"
     pairs = list(zip(frames, (r.grid for r in results), strict=True))
-    ms = median_ms(lambda pair: carve.carve_hull_tables(pair[0], tables, pair[1], min_views=carver.min_views), pairs,
-                   max(len(pairs), repeats // 4))
-    return {"numpy_ms": ms, "numpy_tables_s": build_s, "numpy_tables_mb": tables.nbytes / 1e6,
-            "numpy_lattice": list(tables.lattice.shape)}
+    ms = median_ms(
+        lambda pair: carve.carve_hull_tables(pair[0], tables, pair[1], min_views=carver.min_views),
+        pairs,
+        max(len(pairs), repeats // 4),
+    )
+    return {
+        "numpy_ms": ms,
+        "numpy_tables_s": build_s,
+        "numpy_tables_mb": tables.nbytes / 1e6,
+        "numpy_lattice": list(tables.lattice.shape),
+    }
 
 
 def run(quick: bool = False) -> dict:
@@ -142,12 +151,19 @@ def main(argv=None) -> None:
     parser.add_argument("--out", help="write the JSON entry here")
     args = parser.parse_args(argv)
     r = run(quick=args.quick)
-    print(f"carve on {r['device']} ({r['device_name']}): {r['cameras']} cameras at {r['resolution'][0]}x{r['resolution'][1]}, "
-          f"grid {'x'.join(map(str, r['grid']))}, {r['frames']} frames, {r['samples']['single']} single / {r['samples']['batched']} batched runs (medians)")
-    for key, label in (("jaxskel_ms", "carve_frame (placement + carve)"), ("batched_ms", f"carve_batch, per frame (F={r['batch']})"),
-                       ("numpy_ms", "NumPy peer (precomputed pixel tables)"), ("hull_ms", "Carver.hull (fixed grid, on device)"),
-                       ("dense_ms", "dense fallback (every voxel)"), ("jaxskel_cpu_ms", "carve_frame, process CPU time"),
-                       ("batched_cpu_ms", "carve_batch, process CPU time / frame")):
+    print(
+        f"carve on {r['device']} ({r['device_name']}): {r['cameras']} cameras at {r['resolution'][0]}x{r['resolution'][1]}, "
+        f"grid {'x'.join(map(str, r['grid']))}, {r['frames']} frames, {r['samples']['single']} single / {r['samples']['batched']} batched runs (medians)"
+    )
+    for key, label in (
+        ("jaxskel_ms", "carve_frame (placement + carve)"),
+        ("batched_ms", f"carve_batch, per frame (F={r['batch']})"),
+        ("numpy_ms", "NumPy peer (precomputed pixel tables)"),
+        ("hull_ms", "Carver.hull (fixed grid, on device)"),
+        ("dense_ms", "dense fallback (every voxel)"),
+        ("jaxskel_cpu_ms", "carve_frame, process CPU time"),
+        ("batched_cpu_ms", "carve_batch, process CPU time / frame"),
+    ):
         print(f"  {label:40s} {r[key]:9.2f} ms")
     write_json(args.out, r)
 

@@ -49,10 +49,20 @@ NOISE_M = 0.01
 
 
 def adult_template() -> Template:
-    return symmetric_template({
-        "Head": (0.0, 0.0, 1.75), "Neck": (0.0, 0.0, 1.50), "Pelvis": (0.0, 0.0, 1.00),
-        "ShoulderL": (0.18, 0.0, 1.47), "ElbowL": (0.22, 0.0, 1.18), "HandL": (0.25, 0.0, 0.92),
-        "HipL": (0.10, 0.0, 0.95), "KneeL": (0.10, 0.02, 0.52), "FootL": (0.10, 0.0, 0.08)}, name="adult")
+    return symmetric_template(
+        {
+            "Head": (0.0, 0.0, 1.75),
+            "Neck": (0.0, 0.0, 1.50),
+            "Pelvis": (0.0, 0.0, 1.00),
+            "ShoulderL": (0.18, 0.0, 1.47),
+            "ElbowL": (0.22, 0.0, 1.18),
+            "HandL": (0.25, 0.0, 0.92),
+            "HipL": (0.10, 0.0, 0.95),
+            "KneeL": (0.10, 0.02, 0.52),
+            "FootL": (0.10, 0.0, 0.08),
+        },
+        name="adult",
+    )
 
 
 def make_frames(n: int, seed: int = 0, noise: float = NOISE_M):
@@ -134,9 +144,13 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int, params: fit.Fi
 
     def solve(i):
         args, y0 = setups[i]
-        out = least_squares(lambda y: np.asarray(res_fn(y.astype(np.float32), args), np.float64),
-                            np.asarray(y0, np.float64), method="lm",
-                            jac=lambda y: np.asarray(jac_fn(y.astype(np.float32), args), np.float64), **tolerances)
+        out = least_squares(
+            lambda y: np.asarray(res_fn(y.astype(np.float32), args), np.float64),
+            np.asarray(y0, np.float64),
+            method="lm",
+            jac=lambda y: np.asarray(jac_fn(y.astype(np.float32), args), np.float64),
+            **tolerances,
+        )
         solve.evaluations[i] = (int(out.nfev), int(out.njev or 0))
         return jnp.asarray(out.x, jnp.float32), args
 
@@ -188,9 +202,19 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
                 continue
             chest = pipeline.labels_chest_axis(graph, labels, grid)
             labelled, mask, init = pipeline.fit_inputs(padded, labels, template, shoulder_axis=chest)
-            out.append({"name": f"{seq}@{f}", "graph": padded, "template": template, "init": init,
-                        "labelled": jnp.asarray(labelled), "mask": jnp.asarray(mask),
-                        "left_axis": labels.left_axis.astype(np.float32), "shoulder_axis": chest, "truth": truth[f]})
+            out.append(
+                {
+                    "name": f"{seq}@{f}",
+                    "graph": padded,
+                    "template": template,
+                    "init": init,
+                    "labelled": jnp.asarray(labelled),
+                    "mask": jnp.asarray(mask),
+                    "left_axis": labels.left_axis.astype(np.float32),
+                    "shoulder_axis": chest,
+                    "truth": truth[f],
+                }
+            )
     return out
 
 
@@ -207,12 +231,20 @@ def run_cmu(quick: bool = False) -> dict:
 
     def init_frame(i):
         f = frames[i]
-        return fit_init.init_joints_from_labels(f["labelled"], f["template"], f["graph"], f["mask"], left_axis=f["left_axis"],
-                                                shoulder_axis=f["shoulder_axis"])
+        return fit_init.init_joints_from_labels(
+            f["labelled"],
+            f["template"],
+            f["graph"],
+            f["mask"],
+            left_axis=f["left_axis"],
+            shoulder_axis=f["shoulder_axis"],
+        )
 
     ms = _frames_ms({"fit": fit_frame, "init": init_frame}, len(frames), 3 if quick else 5)
     results = [fit_frame(i) for i in range(len(frames))]
-    errors = np.concatenate([np.linalg.norm(np.asarray(r.joints) - f["truth"], axis=1) for r, f in zip(results, frames, strict=True)])
+    errors = np.concatenate(
+        [np.linalg.norm(np.asarray(r.joints) - f["truth"], axis=1) for r, f in zip(results, frames, strict=True)]
+    )
     return {
         "ms": ms["fit"],
         "init_ms": ms["init"],
@@ -234,13 +266,15 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 
     variants = {"levenberg_marquardt": fit.FitParams()}
     if not quick:
-        variants.update({
-            "levenberg_marquardt_qr": fit.FitParams(linear_solver="qr"),
-            "gauss_newton": fit.FitParams(solver="gauss_newton"),
-            "dogleg": fit.FitParams(solver="dogleg"),
-            "levenberg_marquardt_no_branches": fit.FitParams(branches=False),
-            "levenberg_marquardt_k5": fit.FitParams(samples_per_bone=5),
-        })
+        variants.update(
+            {
+                "levenberg_marquardt_qr": fit.FitParams(linear_solver="qr"),
+                "gauss_newton": fit.FitParams(solver="gauss_newton"),
+                "dogleg": fit.FitParams(solver="dogleg"),
+                "levenberg_marquardt_no_branches": fit.FitParams(branches=False),
+                "levenberg_marquardt_k5": fit.FitParams(samples_per_bone=5),
+            }
+        )
     fns = {
         "jaxskel": lambda i: fit.fit_skeleton(graphs[i], template, inits[i], labelled[i]),
         "init": lambda i: fit_init.init_joints_from_labels(labelled[i], template, graphs[i]),
@@ -253,16 +287,21 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *graphs)
     inits_b, labelled_b = jnp.stack(inits), jnp.stack(labelled)
-    batch_ms = _interleaved_ms({
-        "vmap": lambda: fit.fit_batch(stacked, template, inits_b, labelled_b, vectorize=True),
-        "map": lambda: fit.fit_batch(stacked, template, inits_b, labelled_b),
-    }, reps)
+    batch_ms = _interleaved_ms(
+        {
+            "vmap": lambda: fit.fit_batch(stacked, template, inits_b, labelled_b, vectorize=True),
+            "map": lambda: fit.fit_batch(stacked, template, inits_b, labelled_b),
+        },
+        reps,
+    )
 
     solvers = {}
     for name, prm in variants.items():
         res = [fit.fit_joints(g, lengths, i, lab, mask, prm) for g, i, lab in zip(graphs, inits, labelled, strict=True)]
         solvers[name] = {"ms": frame_ms[name], **_accuracy(res, poses)}
-    acc = _accuracy([fit.fit_skeleton(g, template, i, lab) for g, i, lab in zip(graphs, inits, labelled, strict=True)], poses)
+    acc = _accuracy(
+        [fit.fit_skeleton(g, template, i, lab) for g, i, lab in zip(graphs, inits, labelled, strict=True)], poses
+    )
     out = {
         "jaxskel_ms": frame_ms["jaxskel"],
         "batched_ms": batch_ms["vmap"] / n_frames,
@@ -279,8 +318,11 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
         "device": jax.devices()[0].device_kind,
     }
     out["scipy_lm_ms"] = frame_ms["scipy_lm"]
-    out["scipy_lm"] = {"ms": frame_ms["scipy_lm"], **scipy_tolerances(fit.FitParams()),
-                       **_scipy_accuracy(scipy_lm, poses, n_frames, fit.FitParams().samples_per_bone)}
+    out["scipy_lm"] = {
+        "ms": frame_ms["scipy_lm"],
+        **scipy_tolerances(fit.FitParams()),
+        **_scipy_accuracy(scipy_lm, poses, n_frames, fit.FitParams().samples_per_bone),
+    }
     if source == "cmu":
         out["cmu"] = run_cmu(quick)
     return out
@@ -289,8 +331,12 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames, default solver only")
-    parser.add_argument("--source", choices=("synthetic", "cmu"), default="synthetic",
-                        help="cmu: also time the fit on real pipeline inputs (needs the CMU data)")
+    parser.add_argument(
+        "--source",
+        choices=("synthetic", "cmu"),
+        default="synthetic",
+        help="cmu: also time the fit on real pipeline inputs (needs the CMU data)",
+    )
     parser.add_argument("--out", type=Path, help="write the JSON entry here")
     args = parser.parse_args(argv)
     result = run(quick=args.quick, source=args.source)
@@ -302,8 +348,10 @@ def main(argv=None) -> None:
             print(f"{key:34s}{result[key]:10.3f}")
     if "cmu" in result:
         c = result["cmu"]
-        print(f"{'cmu (real pipeline inputs)':34s}{c['ms']:10.3f}{c['n_steps']:8.1f}{c['not_successful']:8d}"
-              f"{c['median_error_mm']:11.2f}   init {c['init_ms']:.3f} ms, {c['frames']} frames")
+        print(
+            f"{'cmu (real pipeline inputs)':34s}{c['ms']:10.3f}{c['n_steps']:8.1f}{c['not_successful']:8d}"
+            f"{c['median_error_mm']:11.2f}   init {c['init_ms']:.3f} ms, {c['frames']} frames"
+        )
     if args.out:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
 

@@ -45,8 +45,10 @@ def _test_helpers():
 
     path = CHECKOUT / "tests" / "test_match.py"
     if not path.is_file():
-        raise InputError(f"bench match: the synthetic graphs come from the checkout's tests/test_match.py, not found at "
-                         f"{path}; run from a checkout, or with the CMU data in $JAXSKEL_DATA (then CMU frames are used)")
+        raise InputError(
+            f"bench match: the synthetic graphs come from the checkout's tests/test_match.py, not found at "
+            f"{path}; run from a checkout, or with the CMU data in $JAXSKEL_DATA (then CMU frames are used)"
+        )
     spec = importlib.util.spec_from_file_location("_match_test_helpers", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -87,7 +89,9 @@ def _cmu_graphs():
     out = []
     for name, occupancy, grid in bench_scoop.cmu_hulls(1):
         skel, _ = mocap.load_cmu_trial(datasets.cmu_dir(), name.split("@")[0])
-        graph = prune_graph(scoop.scoop_skeleton(occupancy, grid, options.scoop).graph, **dataclasses.asdict(options.prune))
+        graph = prune_graph(
+            scoop.scoop_skeleton(occupancy, grid, options.scoop).graph, **dataclasses.asdict(options.prune)
+        )
         td = template_graph.template_descriptors(skeleton.template_from_asf(skel))
         # Padded as the pipeline pads it: to the smallest of its sizes that holds the graph.
         out.append((name, graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes)), td))
@@ -135,8 +139,18 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
     param = float(options.cost_param)
 
     def stage_one():
-        return head_hypotheses(graph, td, options.max_end_nodes, options.head_candidates, options.root_always_end,
-                               options.normalize_scale, options.scale_bounds, options.cost, param, None)
+        return head_hypotheses(
+            graph,
+            td,
+            options.max_end_nodes,
+            options.head_candidates,
+            options.root_always_end,
+            options.normalize_scale,
+            options.scale_bounds,
+            options.cost,
+            param,
+            None,
+        )
 
     geo, _, found = stage_one()
     count = int(geo.count)
@@ -145,16 +159,33 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
     assign = np.asarray(hungarian(costs, count, 0)[0], np.int32)
     c_matrix = _cost_matrix_jit
     c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)
-    c_us = _median_us(lambda: jax.block_until_ready(c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)),
-                      repeats)
+    c_us = _median_us(
+        lambda: jax.block_until_ready(c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)), repeats
+    )
     return {
         "stage_geodesics_and_C_us": _median_us(lambda: jax.block_until_ready(stage_one()), repeats),
         "stage_hungarian_us": _median_us(lambda: hungarian(costs, count, 0), repeats),
-        "stage_rescaled_us": _median_us(lambda: jax.block_until_ready(resized_costs(
-            matrix, np.int32(count), td.rows, np.float32(1.05), options.cost, param, None)), repeats),
-        "stage_sides_and_interior_us": _median_us(lambda: jax.block_until_ready(interior_and_sides(
-            graph, geo, td, assign, options.left_right, options.arm_axis, options.arm_anchor, scale=np.float32(1.0))),
-            repeats),
+        "stage_rescaled_us": _median_us(
+            lambda: jax.block_until_ready(
+                resized_costs(matrix, np.int32(count), td.rows, np.float32(1.05), options.cost, param, None)
+            ),
+            repeats,
+        ),
+        "stage_sides_and_interior_us": _median_us(
+            lambda: jax.block_until_ready(
+                interior_and_sides(
+                    graph,
+                    geo,
+                    td,
+                    assign,
+                    options.left_right,
+                    options.arm_axis,
+                    options.arm_anchor,
+                    scale=np.float32(1.0),
+                )
+            ),
+            repeats,
+        ),
         "cost_matrix_us": c_us,
         "dtw_in_c_matrix_us": c_us / (options.max_end_nodes * 5),
     }, geo
@@ -192,10 +223,14 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
     options = match.MatchOptions()
     inputs = _inputs(source)
     frames = [(g, td) for _, g, td in inputs]
-    whole = _median_us_cycled({
-        "default": lambda g, td: match.label_graph(g, td, options),
-        "paper": lambda g, td: match.label_graph(g, td, match.PAPER_OPTIONS),
-    }, frames, repeats)
+    whole = _median_us_cycled(
+        {
+            "default": lambda g, td: match.label_graph(g, td, options),
+            "paper": lambda g, td: match.label_graph(g, td, match.PAPER_OPTIONS),
+        },
+        frames,
+        repeats,
+    )
     graph, td = frames[0]
     labels = match.label_graph(graph, td, options)
     stages, geo = _stage_us(graph, td, options, repeats)
@@ -219,8 +254,12 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
-    parser.add_argument("--source", choices=("synthetic", "cmu"), default="synthetic",
-                        help="the input graph(s): synthetic (default) or scooped CMU frames (needs the data)")
+    parser.add_argument(
+        "--source",
+        choices=("synthetic", "cmu"),
+        default="synthetic",
+        help="the input graph(s): synthetic (default) or scooped CMU frames (needs the data)",
+    )
     parser.add_argument("--out", type=Path, help="write the JSON entry here")
     args = parser.parse_args(argv)
     result = run(quick=args.quick, source=args.source)

@@ -35,7 +35,9 @@ def frames_of(sequence: str = SEQUENCE, n_frames: int = 40):
     else:
         config = ExperimentConfig(data=DataConfig(source="builtin"))
         sequence, label = "builtin", "built-in walk (CMU data not found)"
-    skel, positions, names = batch.load_sequence(config.data.source, sequence, config.data.cmu_dir, config.data.builtin_seconds)
+    skel, positions, names = batch.load_sequence(
+        config.data.source, sequence, config.data.cmu_dir, config.data.builtin_seconds
+    )
     rig = batch.sequence_rig(config, positions)
     picks = np.linspace(0, positions.shape[0] - 1, n_frames).astype(int)
     silhouettes = [render.render_silhouettes(rig, positions[f], names) for f in picks]

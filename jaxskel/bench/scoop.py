@@ -94,8 +94,9 @@ class _Painter:
         self.occ[sl] |= inside & (p[..., 2] >= z0) & (p[..., 2] <= z1)
 
 
-def synthetic_body(pose: str = "t", grid: GridSpec | None = None, yaw: float = np.pi / 4,
-                   thicken: float = 0.01) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def synthetic_body(
+    pose: str = "t", grid: GridSpec | None = None, yaw: float = np.pi / 4, thicken: float = 0.01
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """A voxel body standing on the floor at the grid's xy centre, about 1.75 m tall.
 
     Args:
@@ -237,9 +238,15 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
         # TEASAR with physical units in mm; scale/const as kimimaro's README suggests for a ~30 mm
         # invalidation ball; no dust removal (the hulls are clean), no border fixing (one block).
         return kimimaro.skeletonize(
-            occ.astype(np.uint8), teasar_params={"scale": 1.5, "const": 30},
-            anisotropy=(grid.voxel_size * 1e3,) * 3, dust_threshold=0, progress=False,
-            fix_branching=True, fix_borders=False, parallel=1)
+            occ.astype(np.uint8),
+            teasar_params={"scale": 1.5, "const": 30},
+            anisotropy=(grid.voxel_size * 1e3,) * 3,
+            dust_threshold=0,
+            progress=False,
+            fix_branching=True,
+            fix_borders=False,
+            parallel=1,
+        )
 
     def skimage_frame(occ):
         return skeletonize(occ)
@@ -280,14 +287,22 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
-    parser.add_argument("--source", choices=("synthetic", "cmu"), default="synthetic",
-                        help="synthetic voxel bodies (default) or carved hulls of CMU frames (needs the data)")
+    parser.add_argument(
+        "--source",
+        choices=("synthetic", "cmu"),
+        default="synthetic",
+        help="synthetic voxel bodies (default) or carved hulls of CMU frames (needs the data)",
+    )
     parser.add_argument("--out", help="write the JSON entry to this file")
     args = parser.parse_args(argv)
     res = run(quick=args.quick, source=args.source)
     print(f"{'method':<28}{'ms/frame (median)':>18}")
-    for key, label in (("jaxskel_ms", "jaxskel scoop+prune"), ("jaxskel_scoop_ms", "jaxskel scoop only"),
-                       ("kimimaro_ms", "kimimaro (TEASAR)"), ("skimage_ms", "skimage skeletonize (Lee)")):
+    for key, label in (
+        ("jaxskel_ms", "jaxskel scoop+prune"),
+        ("jaxskel_scoop_ms", "jaxskel scoop only"),
+        ("kimimaro_ms", "kimimaro (TEASAR)"),
+        ("skimage_ms", "skimage skeletonize (Lee)"),
+    ):
         print(f"{label:<28}{res[key]:>18.3f}")
     print(f"voxels per volume: {res['n_voxels_each']}; speed-up vs kimimaro: {res['speedup_vs_kimimaro']:.1f}x")
     if args.out:

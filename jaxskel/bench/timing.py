@@ -21,7 +21,9 @@ def median_ms(function, inputs, repeats: int | None = None, clock=time.perf_coun
 
 
 def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {platform.python_implementation()} {platform.python_version()}"
+    return (
+        f"{platform.processor() or platform.machine()}, {platform.python_implementation()} {platform.python_version()}"
+    )
 
 
 def write_json(path, result: dict) -> None:

@@ -62,7 +62,7 @@ class Motion:
         """``(F, ndof)`` values of one bone, in its dof order."""
         return self.values[:, self.columns(bone)]
 
-    def select(self, frames) -> "Motion":
+    def select(self, frames) -> Motion:
         """The motion restricted to ``frames`` (a slice or index array)."""
         values = self.values[frames]
         return Motion(values.reshape(-1, self.values.shape[1]), self.channels, self.frame_rate, self.path)
@@ -96,7 +96,9 @@ def load_cmu_trial(cmu_dir: str | Path, trial: str) -> tuple[AsfSkeleton, Motion
     asf, amc = folder / f"{subject}.asf", folder / f"{trial}.amc"
     for file in (asf, amc):
         if not file.is_file():
-            raise InputError(f"trial {trial!r}: expected the file {file} (layout <cmu_dir>/<subject>/<subject>.asf, <trial>.amc); not found")
+            raise InputError(
+                f"trial {trial!r}: expected the file {file} (layout <cmu_dir>/<subject>/<subject>.asf, <trial>.amc); not found"
+            )
     skeleton = read_asf(asf)
     return skeleton, read_amc(amc, skeleton)
 
@@ -181,7 +183,11 @@ def _amc_header(path, lines: list[str]) -> tuple[str, int]:
         start = k
         break
     if angle_unit is None:
-        raise ParseError(path, "missing ':DEGREES' (or ':RADIANS') header before the first frame", start + 1 if start < len(lines) else None)
+        raise ParseError(
+            path,
+            "missing ':DEGREES' (or ':RADIANS') header before the first frame",
+            start + 1 if start < len(lines) else None,
+        )
     return angle_unit, start
 
 
@@ -205,13 +211,19 @@ def _frame_numbers(path, body: _AmcBody) -> tuple[np.ndarray, np.ndarray]:
     too_long = [k for k in frame_rows if len(text[k].lstrip("0")) > MAX_FRAME_DIGITS]
     if too_long:
         k = too_long[0]
-        raise ParseError(path, f"frame number: expected at most {MAX_FRAME_DIGITS} digits, got {text[k][:60]!r}", int(lineno[k]))
+        raise ParseError(
+            path, f"frame number: expected at most {MAX_FRAME_DIGITS} digits, got {text[k][:60]!r}", int(lineno[k])
+        )
     numbers = np.array([int(text[k]) for k in frame_rows], dtype=np.int64)
     expected = numbers[0] + np.arange(len(numbers))
     bad = np.flatnonzero(numbers != expected)
     if bad.size:
         k = bad[0]
-        raise ParseError(path, f"frame number {numbers[k]} follows frame {numbers[k - 1]} (expected {numbers[k - 1] + 1})", int(lineno[frame_rows[k]]))
+        raise ParseError(
+            path,
+            f"frame number {numbers[k]} follows frame {numbers[k - 1]} (expected {numbers[k - 1] + 1})",
+            int(lineno[frame_rows[k]]),
+        )
     return numbers, frame_rows
 
 
@@ -226,19 +238,28 @@ def _bone_lines(path, skeleton: AsfSkeleton, body: _AmcBody) -> _BoneLines:
     unknown = np.flatnonzero(bone_of < 0)
     if unknown.size:
         k = unknown[0]
-        raise ParseError(path, f"bone '{names[k]}' is not in the skeleton {skeleton.path or skeleton.name}", int(body.lineno[rows[k]]))
+        raise ParseError(
+            path,
+            f"bone '{names[k]}' is not in the skeleton {skeleton.path or skeleton.name}",
+            int(body.lineno[rows[k]]),
+        )
     ndof = np.array([len(skeleton.root_order)] + [len(b.dof) for b in skeleton.bones], dtype=np.int64)
     wrong = np.flatnonzero(counts != ndof[bone_of])
     if wrong.size:
         k = wrong[0]
         dofs = skeleton.root_order if bone_of[k] == 0 else skeleton.bones[bone_of[k] - 1].dof
-        raise ParseError(path, f"bone '{names[k]}': expected {ndof[bone_of[k]]} values ({' '.join(dofs) or 'no dofs'}), got {counts[k]}",
-                         int(body.lineno[rows[k]]))
+        raise ParseError(
+            path,
+            f"bone '{names[k]}': expected {ndof[bone_of[k]]} values ({' '.join(dofs) or 'no dofs'}), got {counts[k]}",
+            int(body.lineno[rows[k]]),
+        )
     frame_of = np.cumsum(body.is_frame)[rows] - 1
     return _BoneLines(rows, split, counts, bone_of, frame_of, ndof)
 
 
-def _check_one_line_per_bone(path, skeleton: AsfSkeleton, body: _AmcBody, bones: _BoneLines, numbers, frame_rows) -> None:
+def _check_one_line_per_bone(
+    path, skeleton: AsfSkeleton, body: _AmcBody, bones: _BoneLines, numbers, frame_rows
+) -> None:
     """No bone twice in a frame, and every bone with dofs in every frame."""
     point_names = skeleton.point_names
     n_frames, n_points = len(numbers), len(point_names)
@@ -247,7 +268,11 @@ def _check_one_line_per_bone(path, skeleton: AsfSkeleton, body: _AmcBody, bones:
     dup = np.flatnonzero(np.diff(slot[order]) == 0)
     if dup.size:
         k = order[dup[0] + 1]
-        raise ParseError(path, f"bone '{bones.split[k][0]}' appears twice in frame {numbers[bones.frame_of[k]]}", int(body.lineno[bones.rows[k]]))
+        raise ParseError(
+            path,
+            f"bone '{bones.split[k][0]}' appears twice in frame {numbers[bones.frame_of[k]]}",
+            int(body.lineno[bones.rows[k]]),
+        )
     present = np.zeros((n_frames, n_points), dtype=bool)
     present[bones.frame_of, bones.bone_of] = True
     missing = ~present & (bones.ndof > 0)[None, :]
@@ -255,7 +280,9 @@ def _check_one_line_per_bone(path, skeleton: AsfSkeleton, body: _AmcBody, bones:
         f = int(np.flatnonzero(missing.any(axis=1))[0])
         absent = [point_names[i] for i in np.flatnonzero(missing[f])]
         what = "truncated file? " if f == n_frames - 1 else ""
-        raise ParseError(path, f"{what}frame {numbers[f]} lacks bone(s) {', '.join(absent)}", int(body.lineno[frame_rows[f]]))
+        raise ParseError(
+            path, f"{what}frame {numbers[f]} lacks bone(s) {', '.join(absent)}", int(body.lineno[frame_rows[f]])
+        )
 
 
 def _amc_values(path, body: _AmcBody, bones: _BoneLines) -> np.ndarray:
@@ -271,7 +298,11 @@ def _amc_values(path, body: _AmcBody, bones: _BoneLines) -> np.ndarray:
                 if not all(math.isfinite(float(t)) for t in p[1:]):
                     raise ValueError
             except ValueError:
-                raise ParseError(path, f"bone '{p[0]}': expected finite numbers, got {' '.join(p[1:])!r}", int(body.lineno[bones.rows[k]])) from None
+                raise ParseError(
+                    path,
+                    f"bone '{p[0]}': expected finite numbers, got {' '.join(p[1:])!r}",
+                    int(body.lineno[bones.rows[k]]),
+                ) from None
     return flat
 
 

@@ -119,7 +119,9 @@ def topological_order(bones) -> list[int]:
         frontier += [bones[c].name for c in children]
     if len(order) != len(bones):
         missing = sorted(set(range(len(bones))) - set(order))
-        raise InputError(f"AsfSkeleton: bones {[bones[i].name for i in missing]} are not connected to the root (a cycle?)")
+        raise InputError(
+            f"AsfSkeleton: bones {[bones[i].name for i in missing]} are not connected to the root (a cycle?)"
+        )
     return order
 
 
@@ -167,12 +169,18 @@ class _AsfParse:
         tokens = line.split()
         if tokens[0].startswith(":"):
             if self.bone is not None:
-                raise ParseError(self.path, f"bone block opened at line {self.bone['line']} has no 'end' before {tokens[0]}", lineno)
+                raise ParseError(
+                    self.path, f"bone block opened at line {self.bone['line']} has no 'end' before {tokens[0]}", lineno
+                )
             self.section = tokens[0][1:].lower()
             self.seen_sections.add(self.section)
             return
-        handler = {"units": self.units_line, "root": self.root_line, "bonedata": self.bonedata_line,
-                   "hierarchy": self.hierarchy_line}.get(self.section)
+        handler = {
+            "units": self.units_line,
+            "root": self.root_line,
+            "bonedata": self.bonedata_line,
+            "hierarchy": self.hierarchy_line,
+        }.get(self.section)
         if handler is not None:  # other sections (version, documentation, unknown ones) are ignored
             handler(tokens[0].lower(), tokens, line, lineno)
 
@@ -193,7 +201,9 @@ class _AsfParse:
             order = tuple(t.lower() for t in tokens[1:])
             bad = [t for t in order if t not in ROTATION_DOFS + TRANSLATION_DOFS]
             if bad or len(set(order)) != len(order):
-                raise ParseError(path, f"root order: expected distinct channels among TX TY TZ RX RY RZ, got {given!r}", lineno)
+                raise ParseError(
+                    path, f"root order: expected distinct channels among TX TY TZ RX RY RZ, got {given!r}", lineno
+                )
             self.root["order"] = order
         elif key == "axis":
             if len(tokens) != 2 or tokens[1].upper() not in AXIS_ORDERS:
@@ -208,7 +218,9 @@ class _AsfParse:
         path = self.path
         if key == "begin":
             if self.bone is not None:
-                raise ParseError(path, f"'begin' inside the bone block opened at line {self.bone['line']} (missing 'end')", lineno)
+                raise ParseError(
+                    path, f"'begin' inside the bone block opened at line {self.bone['line']} (missing 'end')", lineno
+                )
             self.bone, self.last_key = {"line": lineno, "limits": []}, None
         elif self.bone is None:
             raise ParseError(path, f"expected 'begin' of a bone block, got {line!r}", lineno)
@@ -216,7 +228,7 @@ class _AsfParse:
             self.raw_bones.append(_finish_bone(path, self.bone, lineno))
             self.bone = None
         elif key == "limits" or (self.last_key == "limits" and tokens[0].startswith("(")):
-            self.bone["limits"] += _limits(path, line[len("limits"):] if key == "limits" else line, lineno)
+            self.bone["limits"] += _limits(path, line[len("limits") :] if key == "limits" else line, lineno)
             self.last_key = "limits"
         else:
             self.last_key = key
@@ -246,8 +258,12 @@ class _AsfParse:
             dof = tuple(t.lower() for t in tokens[1:])
             bad = [t for t in dof if t not in ROTATION_DOFS]
             if bad or len(set(dof)) != len(dof):
-                raise ParseError(path, "bone dof: expected distinct rotations among rx ry rz (translation and length dofs "
-                                 f"are not supported), got {given!r}", lineno)
+                raise ParseError(
+                    path,
+                    "bone dof: expected distinct rotations among rx ry rz (translation and length dofs "
+                    f"are not supported), got {given!r}",
+                    lineno,
+                )
             bone["dof"] = (dof, lineno)
 
     def hierarchy_line(self, key: str, tokens: list[str], line: str, lineno: int) -> None:
@@ -271,7 +287,9 @@ class _AsfParse:
         if "order" not in self.root:
             raise ParseError(path, "root: missing 'order'")
         if not self.raw_bones:
-            raise ParseError(path, "expected bone blocks ('begin' ... 'end') in :bonedata, got none (truncated file?)", n_lines)
+            raise ParseError(
+                path, "expected bone blocks ('begin' ... 'end') in :bonedata, got none (truncated file?)", n_lines
+            )
 
 
 def _limits(path, text: str, lineno: int) -> list[tuple[float, float]]:
@@ -328,7 +346,11 @@ def _asf_parents(path, raw_bones: list[dict], hierarchy_lines) -> dict[str, tupl
             if child not in names:
                 raise ParseError(path, f"hierarchy: child '{child}' is not a bone of :bonedata", lineno)
             if child in parents:
-                raise ParseError(path, f"hierarchy: bone '{child}' already has parent '{parents[child][0]}' (line {parents[child][1]})", lineno)
+                raise ParseError(
+                    path,
+                    f"hierarchy: bone '{child}' already has parent '{parents[child][0]}' (line {parents[child][1]})",
+                    lineno,
+                )
             parents[child] = (parent, lineno)
     return parents
 
@@ -342,16 +364,18 @@ def _asf_skeleton(parse: _AsfParse, parents: dict[str, tuple[str, int]]) -> AsfS
     for b in parse.raw_bones:
         if b["name"] not in parents:
             raise ParseError(path, f"bone '{b['name']}' has no parent in :hierarchy", b["line"])
-        bones.append(AsfBone(
-            name=b["name"],
-            direction=b["direction"],
-            length=b["length"] * scale,
-            axis=tuple(a * to_deg for a in b["axis"][0]),
-            axis_order=b["axis"][1],
-            dof=b["dof"],
-            parent=parents[b["name"]][0],
-            limits=tuple((lo * to_deg, hi * to_deg) for lo, hi in b["limits"]),
-        ))
+        bones.append(
+            AsfBone(
+                name=b["name"],
+                direction=b["direction"],
+                length=b["length"] * scale,
+                axis=tuple(a * to_deg for a in b["axis"][0]),
+                axis_order=b["axis"][1],
+                dof=b["dof"],
+                parent=parents[b["name"]][0],
+                limits=tuple((lo * to_deg, hi * to_deg) for lo, hi in b["limits"]),
+            )
+        )
     root = parse.root
     position = root.get("position", (0.0, 0.0, 0.0))
     try:

@@ -51,7 +51,9 @@ class BvhMotion:
         if len(self.parents) != n or len(self.channels) != n or len(end_site) != n or offsets.shape != (n, 3):
             raise InputError(f"BvhMotion: expected names, parents, channels, end_site and offsets for {n} joints")
         if any(not (-1 <= p < i) for i, p in enumerate(self.parents)) or self.parents[0] != -1:
-            raise InputError(f"BvhMotion.parents: expected -1 for joint 0 and each parent before its child, got {self.parents}")
+            raise InputError(
+                f"BvhMotion.parents: expected -1 for joint 0 and each parent before its child, got {self.parents}"
+            )
         for name, chans in zip(self.names, self.channels):
             bad = [c for c in chans if c not in _BVH_CHANNELS]
             if bad:
@@ -89,8 +91,16 @@ def read_bvh(path: str | Path) -> BvhMotion:
     n_frames, frame_time, time_line = _motion_header(tokens)
     width = sum(len(c) for c in tree.channels)
     values = _frames(path, lines, tokens.next_line(), width, n_frames, time_line)
-    return BvhMotion(tuple(tree.names), tuple(tree.parents), np.array(tree.offsets), tuple(tree.channels), values,
-                     frame_time, tuple(tree.end_site), str(path))
+    return BvhMotion(
+        tuple(tree.names),
+        tuple(tree.parents),
+        np.array(tree.offsets),
+        tuple(tree.channels),
+        values,
+        frame_time,
+        tuple(tree.end_site),
+        str(path),
+    )
 
 
 class _Tokens:
@@ -104,7 +114,11 @@ class _Tokens:
     def take(self, expected: str | None = None) -> tuple[str, int]:
         """The next token and its line; ``expected`` (compared case-insensitively) or ParseError."""
         if self.pos >= len(self.tokens):
-            raise ParseError(self.path, f"unexpected end of file{'' if expected is None else f', expected {expected!r}'}", self.n_lines)
+            raise ParseError(
+                self.path,
+                f"unexpected end of file{'' if expected is None else f', expected {expected!r}'}",
+                self.n_lines,
+            )
         tok, n = self.tokens[self.pos]
         if expected is not None and tok.upper() != expected.upper():
             raise ParseError(self.path, f"expected {expected!r}, got {tok!r}", n)
@@ -131,10 +145,16 @@ class _Hierarchy:
         """Read one joint's block (after its name), its children's recursively."""
         path, take = self.path, self.tokens.take
         if depth > MAX_BVH_DEPTH:
-            raise ParseError(path, f"joint {name!r}: expected a hierarchy at most {MAX_BVH_DEPTH} joints deep, got deeper", line)
+            raise ParseError(
+                path, f"joint {name!r}: expected a hierarchy at most {MAX_BVH_DEPTH} joints deep, got deeper", line
+            )
         if not is_end:
             if name in self.joint_lines:
-                raise ParseError(path, f"joint name {name!r}: expected unique joint names, got it again (first at line {self.joint_lines[name]})", line)
+                raise ParseError(
+                    path,
+                    f"joint name {name!r}: expected unique joint names, got it again (first at line {self.joint_lines[name]})",
+                    line,
+                )
             self.joint_lines[name] = line
         index = len(self.names)
         self.names.append(name)
@@ -197,7 +217,7 @@ def _motion_header(tokens: _Tokens) -> tuple[int, float, int]:
 
 def _frames(path, lines: list[str], first: int, width: int, n_frames: int, time_line: int) -> np.ndarray:
     """(F, D) values of the frame lines from line ``first`` on, each of ``width`` finite numbers."""
-    rows = [(n, raw.split()) for n, raw in enumerate(lines[first - 1:], first) if raw.strip()]
+    rows = [(n, raw.split()) for n, raw in enumerate(lines[first - 1 :], first) if raw.strip()]
     for n, row in rows:
         if len(row) != width:
             raise ParseError(path, f"frame line: expected {width} values, got {len(row)}", n)
@@ -279,7 +299,7 @@ def bvh_forward_kinematics(
     column = 0
     for j in range(n_joints):
         chans = bvh.channels[j]
-        vals = bvh.values[:, column:column + len(chans)]
+        vals = bvh.values[:, column : column + len(chans)]
         column += len(chans)
         local_t = np.broadcast_to(bvh.offsets[j], (n_frames, 3)).copy()
         rot = np.broadcast_to(np.eye(3), (n_frames, 3, 3))
@@ -326,7 +346,14 @@ def asf_to_bvh(
     def euler(local: np.ndarray) -> np.ndarray:  # intrinsic, listed order = matrix product order
         return Rotation.from_matrix(local).as_euler(order, degrees=True)
 
-    names, parents, offsets, channels, end_site, columns = ["root"], [-1], [np.zeros(3)], [("Xposition", "Yposition", "Zposition") + rot_channels], [False], []
+    names, parents, offsets, channels, end_site, columns = (
+        ["root"],
+        [-1],
+        [np.zeros(3)],
+        [("Xposition", "Yposition", "Zposition") + rot_channels],
+        [False],
+        [],
+    )
     columns.append(np.concatenate([tips[:, 0] / length_scale, euler(rots[:, 0])], axis=1))
 
     def emit(bone: AsfBone, parent_joint: int) -> None:
@@ -335,7 +362,11 @@ def asf_to_bvh(
         parents.append(parent_joint)
         end_site.append(False)
         parent_bone = None if bone.parent == "root" else skeleton.bone(bone.parent)
-        offsets.append(np.zeros(3) if parent_bone is None else parent_bone.length * np.asarray(parent_bone.direction) / length_scale)
+        offsets.append(
+            np.zeros(3)
+            if parent_bone is None
+            else parent_bone.length * np.asarray(parent_bone.direction) / length_scale
+        )
         channels.append(rot_channels)
         p, i = slot[bone.parent], slot[bone.name]
         local = np.swapaxes(rots[:, p], -1, -2) @ rots[:, i]
@@ -353,5 +384,12 @@ def asf_to_bvh(
     for bone in skeleton.bones:
         if bone.parent == "root":
             emit(bone, 0)
-    return BvhMotion(tuple(names), tuple(parents), np.array(offsets), tuple(channels),
-                     np.concatenate(columns, axis=1), 1.0 / motion.frame_rate, tuple(end_site))
+    return BvhMotion(
+        tuple(names),
+        tuple(parents),
+        np.array(offsets),
+        tuple(channels),
+        np.concatenate(columns, axis=1),
+        1.0 / motion.frame_rate,
+        tuple(end_site),
+    )
