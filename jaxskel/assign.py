@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,9 @@ from jaxskel.geodesic import Geodesics, tree_geodesics
 from jaxskel.graph import PaddedGraph
 from jaxskel.skeleton import END_JOINTS
 from jaxskel.template_graph import TemplateDescriptors, scale_from_reach
+
+# A field the next stage does not read: None at runtime (each array passed costs dispatch time).
+_UNREAD = cast(Array, None)
 
 
 def _hypotheses(geo: Geodesics, head_candidates: int):
@@ -79,7 +82,7 @@ class HeadHypotheses(NamedTuple):
     end_nodes: Int[Array, N]
     end_matrix: Float[Array, "N N"]
     head_distances: Float[Array, 5]
-    count: Int[Array, ""]
+    count: Int[Array, ""]  # type: ignore[assignment]  # a field named like tuple.count, on purpose
     num_end_nodes: Int[Array, ""]
     valid: Bool[Array, ""]
 
@@ -161,8 +164,12 @@ def head_hypotheses(
     )
     # The graph's positions and mask come back as device arrays for the sides stage (cheaper than
     # copying the host's arrays again).
-    device_graph = PaddedGraph(jnp.asarray(graph.positions, jnp.float32), None, jnp.asarray(graph.mask, bool), None)
-    for_sides = Geodesics(geo.depth, geo.ancestors, geo.end_nodes, None, None, None, geo.node_to_end, None, None, None)
+    device_graph = PaddedGraph(
+        jnp.asarray(graph.positions, jnp.float32), _UNREAD, jnp.asarray(graph.mask, bool), _UNREAD
+    )
+    for_sides = Geodesics(
+        geo.depth, geo.ancestors, geo.end_nodes, _UNREAD, _UNREAD, _UNREAD, geo.node_to_end, _UNREAD, _UNREAD, _UNREAD
+    )
     return for_sides, device_graph, hypotheses
 
 
@@ -197,7 +204,7 @@ def resized_costs(
     Returns:
         :class:`ResizedCosts`.
     """
-    rows = rows * scale
+    rows = cast(Array, rows * scale)  # traced: an Array
     costs = dtw.cost_matrices(jnp.asarray(matrix, jnp.float32)[None], count, rows[None], cost, cost_param, gamma)[0]
     return ResizedCosts(jnp.where(jnp.isfinite(costs), costs, jnp.inf), dtw.null_costs(rows, cost, cost_param))
 
@@ -292,7 +299,7 @@ def assign_end_nodes(
     return assign, rejected
 
 
-def choose_head(totals: Float[np.ndarray, K], switch_ratio: float | None, root_is_head: bool = True) -> int:
+def choose_head(totals: Float[np.ndarray, K], switch_ratio: float | None, root_is_head: bool | np.bool_ = True) -> int:
     """Which head hypothesis to keep from the summed match costs ``totals`` (hypothesis 0 = the root).
 
     The root stays the head unless another hypothesis costs less than ``switch_ratio`` times the
@@ -337,7 +344,9 @@ def assign_hypotheses(
     return assigns, totals
 
 
-def root_may_be_head(root_fill: float | np.floating | None, min_head_fill: float | int | None, count: int) -> bool:
+def root_may_be_head(
+    root_fill: float | np.floating | None, min_head_fill: float | int | None, count: int
+) -> bool | np.bool_:
     """The root-fill rule: False when the hull fills less than ``min_head_fill`` of the ball around
     the root (``root_fill``, :attr:`jaxskel.scoop.ScoopResult.root_fill`): a thin root is a raised
     hand, no head (see :func:`choose_head`'s ``root_is_head``).

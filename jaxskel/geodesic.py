@@ -43,7 +43,7 @@ class Geodesics(NamedTuple):
     ancestors: Bool[Array, "M M"]
     end_nodes: Int[Array, N]
     end_mask: Bool[Array, N]
-    count: Int[Array, ""]
+    count: Int[Array, ""]  # type: ignore[assignment]  # a field named like tuple.count, on purpose
     num_end_nodes: Int[Array, ""]
     node_to_end: Float[Array, "M N"]
     end_matrix: Float[Array, "N N"]

@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -368,7 +368,8 @@ def _device_bounds(bounds: tuple[float, float]):
 def _choose_head(found: HeadHypotheses, options: MatchOptions, root_fill) -> _Choice:
     """Step 2, eq. 4's assignment of each hypothesis (raw lengths) and the head."""
     count = int(found.count)
-    costs = found.costs[:, :count].astype(np.float64)
+    # ``found`` was fetched to the host (``_fetch``): NumPy arrays under the device-typed fields.
+    costs = cast(np.ndarray, found.costs[:, :count].astype(np.float64))
     assigns, totals = assign_hypotheses(costs, count, options.head_is_root)
     best = (
         choose_head(totals, options.head_switch_ratio, root_may_be_head(root_fill, options.min_head_fill, count))
@@ -376,7 +377,8 @@ def _choose_head(found: HeadHypotheses, options: MatchOptions, root_fill) -> _Ch
         else 0
     )
     assign = assigns[best] if assigns else np.full(len(END_JOINTS), -1, dtype=np.int64)
-    return _Choice(best, assign, totals, costs[best], found.null_costs.astype(np.float64), float(found.scales[best]))
+    null_costs = cast(np.ndarray, found.null_costs.astype(np.float64))
+    return _Choice(best, assign, totals, costs[best], null_costs, float(found.scales[best]))
 
 
 def _resize_and_assign(
@@ -384,8 +386,11 @@ def _resize_and_assign(
 ) -> _Choice:
     """Step 3 (``normalize_scale``): C with the template resized to the chosen head's graph, assigned again."""
     count = int(found.count)
-    if choice.hypothesis == 0:  # computed with the hypotheses
-        costs, null = found.resized_costs[:count].astype(np.float64), found.resized_null_costs.astype(np.float64)
+    costs: np.ndarray
+    null: np.ndarray
+    if choice.hypothesis == 0:  # computed with the hypotheses (``found`` holds host arrays)
+        costs = cast(np.ndarray, found.resized_costs[:count].astype(np.float64))
+        null = cast(np.ndarray, found.resized_null_costs.astype(np.float64))
     else:
         order = found.orders[choice.hypothesis].astype(np.int64)
         resized = _fetch(
@@ -458,13 +463,14 @@ def _status(count: int, num_end_nodes: int, rejected) -> str:
 def _labels(found: HeadHypotheses, choice: _Choice, rejected, sides: SideLabels) -> Labels:
     """Step 5's results and the assignment's as :class:`Labels`."""
     count = int(found.count)
-    ends = found.end_nodes[:count].astype(np.int64)
+    # ``found`` and ``sides`` were fetched to the host: NumPy arrays under the device-typed fields.
+    ends = cast(np.ndarray, found.end_nodes[:count].astype(np.int64))
     final_assign = sides.assign.astype(np.int64)
     used = np.zeros(count, dtype=bool)
     used[final_assign[final_assign >= 0]] = True
     match_costs = np.array([choice.costs[r, j] if r >= 0 else np.nan for j, r in enumerate(final_assign)])
     return Labels(
-        nodes=sides.nodes.astype(np.int64),
+        nodes=cast(np.ndarray, sides.nodes.astype(np.int64)),
         end_nodes=ends,
         spurious=ends[~used],
         cost_matrix=choice.costs,
@@ -472,22 +478,22 @@ def _labels(found: HeadHypotheses, choice: _Choice, rejected, sides: SideLabels)
         status=_status(count, int(found.num_end_nodes), rejected),
         num_end_nodes=int(found.num_end_nodes),
         swapped=(bool(sides.swaps[0]), bool(sides.swaps[1])),
-        side_margins=sides.margins.astype(np.float64),
+        side_margins=cast(np.ndarray, sides.margins.astype(np.float64)),
         scale=choice.scale,
         head_costs=choice.totals,
         hypothesis=int(choice.hypothesis),
-        left_axis=sides.left_axis.astype(np.float64),
+        left_axis=cast(np.ndarray, sides.left_axis.astype(np.float64)),
     )
 
 
 def _invalid_graph(found: HeadHypotheses) -> Labels:
     count = int(found.count)
-    ends = found.end_nodes[:count].astype(np.int64)
+    ends = cast(np.ndarray, found.end_nodes[:count].astype(np.int64))  # host arrays (``_fetch``)
     return Labels(
         nodes=np.full(len(LABELLED_JOINTS), -1, dtype=np.int64),
         end_nodes=ends,
         spurious=ends,
-        cost_matrix=found.costs[0, :count].astype(np.float64),
+        cost_matrix=cast(np.ndarray, found.costs[0, :count].astype(np.float64)),
         match_costs=np.full(len(END_JOINTS), np.nan),
         status="invalid_graph",
         num_end_nodes=int(found.num_end_nodes),

@@ -9,7 +9,7 @@ head's end node, which need not be the graph's root.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +20,9 @@ from jaxskel.errors import InputError
 from jaxskel.geodesic import Geodesics
 from jaxskel.graph import PaddedGraph
 from jaxskel.template_graph import TemplateDescriptors, scale_template
+
+# A field the stage does not read: None at runtime (each array passed costs dispatch time).
+_UNREAD = cast(Array, None)
 
 _HIGHEST = jax.lax.Precision.HIGHEST  # GPUs would otherwise multiply float32 in TF32 (~1e-3 relative)
 
@@ -351,18 +354,18 @@ def interior_and_sides(
     if arm_anchor not in ARM_ANCHORS:
         raise InputError(f"arm_anchor: expected one of {ARM_ANCHORS}, got {arm_anchor!r}")
     # Only the fields the stage reads go in: every array passed costs dispatch time.
-    graph = PaddedGraph(graph.positions, None, graph.mask, None)
+    graph = PaddedGraph(graph.positions, _UNREAD, graph.mask, _UNREAD)
     geodesics = Geodesics(
         geodesics.depth,
         geodesics.ancestors,
         geodesics.end_nodes,
-        None,
-        None,
-        None,
+        _UNREAD,
+        _UNREAD,
+        _UNREAD,
         geodesics.node_to_end,
-        None,
-        None,
-        None,
+        _UNREAD,
+        _UNREAD,
+        _UNREAD,
     )
     return _sides_jit(
         graph,
