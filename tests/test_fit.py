@@ -20,7 +20,7 @@ from jaxskel.errors import InputError
 from jaxskel.graph import PaddedGraph, SkeletalGraph
 from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, symmetric_template
 
-# The acceptance bounds.
+# Tolerances of the fit tests.
 BONE_LENGTH_TOL = 1e-3  # m: fitted bone lengths vs the template's
 POSE_TOL = 0.010  # m per joint: fitted vs true pose
 INIT_PERTURBATION = 0.10  # m: largest joint displacement of a perturbed initialisation

@@ -36,7 +36,7 @@ def test_walk_frames_are_estimated_with_bone_lengths_kept(walk):
         assert result.joints is not None, result.status
         parent, child = np.array(skeleton.BONES).T
         lengths = np.linalg.norm(result.joints[child] - result.joints[parent], axis=1)
-        np.testing.assert_allclose(lengths, template_lengths, atol=1e-3)  # 1 mm, issue 6
+        np.testing.assert_allclose(lengths, template_lengths, atol=1e-3)  # 1 mm
         ends = [JOINT_INDEX[j] for j in ("Head", "HandL", "HandR", "FootL", "FootR")]
         limb_errors.append(np.linalg.norm(result.joints[ends] - truth[frame, ends], axis=1))
         assert set(result.times_ms) == {"carve", "scoop", "match", "fit", "total"}
@@ -110,7 +110,7 @@ def test_estimate_command_on_the_real_four_camera_scene(silhouettes_dir, tmp_pat
     records = json.loads((tmp_path / "joints.json").read_text())
     assert len(records) == 1 and records[0]["joints"] is not None, records[0]["status"]
     joints = np.array([records[0]["joints"][j] for j in JOINTS])
-    # No ground truth: a loose check (issue 6): the head is the highest joint, the feet near the floor.
+    # No ground truth: a loose check: the head is the highest joint, the feet near the floor.
     assert np.argmax(joints[:, 2]) == JOINT_INDEX["Head"]
     assert joints[JOINT_INDEX["FootL"], 2] < 0.2 and joints[JOINT_INDEX["FootR"], 2] < 0.2
     assert (tmp_path / "joints.csv").is_file() and (tmp_path / "figures" / "frame0.png").is_file()

@@ -1,4 +1,4 @@
-"""Robustness (issue 8): hard frames through the whole estimator give a documented status and never
+"""Robustness: hard frames through the whole estimator give a documented status and never
 an exception; a config run repeats byte for byte; property-based invariants of carving, labelling
 and fitting.
 
@@ -36,7 +36,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 # The paper's Table 1 radius: a joint farther than this from the truth is an error.
 LABEL_TOL = 0.10  # m
-# Issue 6: returned joints keep the template's bone lengths.
+# Returned joints keep the template's bone lengths.
 BONE_LENGTH_TOL = 1e-3  # m
 # Every status pipeline.py's module docstring documents (the labelling ones are match.STATUSES).
 DOCUMENTED_STATUSES = (
