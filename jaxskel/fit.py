@@ -47,7 +47,7 @@ Static (recompiles when changed): ``M``, ``samples_per_bone``, ``candidates_per_
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import equinox as eqx
 import jax
@@ -442,7 +442,8 @@ def _make_solver(params: FitParams):
     cls = {"levenberg_marquardt": optx.LevenbergMarquardt, "gauss_newton": optx.GaussNewton, "dogleg": optx.Dogleg}[
         params.solver
     ]
-    return cls(rtol=params.rtol, atol=params.atol * _RESIDUAL_SCALE, linear_solver=linear)
+    # optimistix annotates the tolerances as float; traced values work (arithmetic only, above).
+    return cls(rtol=params.rtol, atol=params.atol * _RESIDUAL_SCALE, linear_solver=linear)  # type: ignore[arg-type]
 
 
 # Residuals are in decimetres inside the solve. Levenberg-Marquardt starts with damping 1 relative
@@ -468,7 +469,9 @@ def _prepare_args(graph: PaddedGraph, lengths, init_joints, labelled, label_mask
     init_joints = jnp.asarray(init_joints, dtype)
     n_cand = min(params.candidates_per_bone, seg_a.shape[0])
     if params.branches:
-        allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask, params.free_arm_length > 0)
+        # Real[ArrayLike, ""] rules out complex at runtime; mypy reads it as ArrayLike, complex included.
+        allow_free = params.free_arm_length > 0  # type: ignore[operator]
+        allowed = _branch_edges(graph, jax.lax.stop_gradient(labels), label_mask, allow_free)
         # An arm whose path off the trunk is shorter than ``free_arm_length`` arm lengths lies along
         # the torso: only the labels, the bone lengths and the girdle prior place it.
         arm_len = lengths[ARM_OF_BONE[:, 0]] + lengths[ARM_OF_BONE[:, 1]]
@@ -513,7 +516,7 @@ def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, par
         # leaves, and each leaf is a separate XLA kernel on CPU.
         return jnp.concatenate(_residual_parts(y, a, k)[2])
 
-    sol = optx.least_squares(
+    sol: optx.Solution = optx.least_squares(
         residuals,
         _make_solver(params),
         y0,
@@ -523,7 +526,7 @@ def _fit_one(graph: PaddedGraph, lengths, init_joints, labelled, label_mask, par
         adjoint=optx.ImplicitAdjoint(),
     )
     joints, bone_vec, parts = _residual_parts(sol.value, args, k)
-    loss = 0.5 * sum(jnp.sum(p * p) for p in parts) / _RESIDUAL_SCALE**2
+    loss = cast(Array, 0.5 * sum(jnp.sum(p * p) for p in parts) / _RESIDUAL_SCALE**2)  # traced: an Array
     graph_rms = jnp.sqrt(jnp.mean(jnp.sum(bone_vec * bone_vec, axis=0)))
     return FitResult(
         joints=joints,
@@ -691,7 +694,7 @@ def sample_graph_from_joints(
         raise InputError(f"joints: expected finite float[{N_JOINTS},3], got {describe_array(joints)}")
     if not spacing > 0:
         raise InputError(f"spacing: expected a positive distance in m, got {spacing}")
-    neighbours = {j: [] for j in range(N_JOINTS)}
+    neighbours: dict[int, list[int]] = {j: [] for j in range(N_JOINTS)}
     for p, c in BONES:
         neighbours[p].append(c)
         neighbours[c].append(p)

@@ -140,7 +140,7 @@ def template_rest(template: Template) -> Array:
     return jnp.asarray(template.rest_positions, jnp.float32)
 
 
-def bone_lengths_of(template, name="template") -> Array:
+def bone_lengths_of(template, name="template") -> Array | np.ndarray:
     """Bone lengths (14,) of a Template, or a checked array of them."""
     if isinstance(template, Template):
         return template_lengths(template)
@@ -151,7 +151,7 @@ def bone_lengths_of(template, name="template") -> Array:
     return lengths
 
 
-def check_array(x, shape, name, lead: int = 0, dtype=None):
+def check_array(x, shape, name, lead: int = 0, dtype=None) -> np.ndarray | Array:
     """``x`` as an array of ``lead`` leading axes then ``shape``, float (or bool with ``dtype=bool``)."""
     arr = x if hasattr(x, "shape") and hasattr(x, "dtype") else np.asarray(x)
     want_bool = dtype is bool

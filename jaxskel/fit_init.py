@@ -305,7 +305,7 @@ def _pose(body: _Body, lat, bends):
     fwd = jnp.cross(body.up, lat)
     rest_dir = _rest_directions(body, lat)
     lengths, lab, mask = body.lengths, body.lab, body.mask
-    joints = [None] * len(JOINTS)
+    joints: list = [None] * len(JOINTS)  # each filled with an Array below
     joints[PELVIS] = body.anchor
 
     def place(child, direction):

@@ -84,7 +84,7 @@ over voxels; ``jaxskel bench`` times it beside kimimaro's TEASAR and scikit-imag
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -249,7 +249,7 @@ def scoop_skeleton(
         return ScoopResult(_empty_graph(), None, 0, 0, (), STATUS_EMPTY)
     blk = _voxel_blocks(xyz, occ.shape, grid, params.block)
     seed_voxel = _seed_voxel(xyz)
-    seed = tuple(int(c[seed_voxel]) for c in xyz)
+    seed = cast("tuple[int, int, int]", tuple(int(c[seed_voxel]) for c in xyz))
     seed_block = int(blk.vb[seed_voxel])
     nb = _block_neighbours(blk)
     pred, depth = _frontier_depths(nb, seed_block)
@@ -302,7 +302,7 @@ class _Blocks(NamedTuple):
     lut: np.ndarray  # padded block grid -> block number; B where there is no block
     vb: np.ndarray  # (V,) the block of each voxel
     masks: np.ndarray  # (B,) occupancy masks (bit (i*b + j)*b + k for the voxel at offset (i, j, k))
-    count: np.ndarray  # (B,) voxels per block
+    count: np.ndarray  # type: ignore[assignment]  # (B,) voxels per block; a field named like tuple.count
     base: list  # per axis, (B,) the grid index of each block's first voxel
     sums: list  # per axis, (B,) the sum of the voxels' grid indices
     sq: np.ndarray  # (B,) the sum of the voxels' |index|^2
@@ -320,7 +320,7 @@ def _occupied_voxels(occ: np.ndarray):
     return x, y, z
 
 
-def _voxel_blocks(xyz, shape, grid: GridSpec, b: int) -> _Blocks:
+def _voxel_blocks(xyz: tuple[np.ndarray, np.ndarray, np.ndarray], shape, grid: GridSpec, b: int) -> _Blocks:
     """Group the voxels into blocks: a handful of passes over the occupied voxels (their block's
     padded index and their bit within it), one bincount for each block's occupancy mask, and per
     block counts and coordinate sums from the mask by table lookup."""
@@ -378,7 +378,7 @@ def _block_phase(grid: GridSpec, b: int) -> tuple[int, int, int]:
     """Where the block lattice starts in the grid: blocks are aligned to the world's voxel lattice
     (block corners at multiples of ``b`` voxel sizes from the world origin), not to the grid's
     corner, so the graph of a body does not change when the grid is placed a voxel further on."""
-    return tuple(int(round(o / grid.voxel_size)) % b for o in grid.origin)
+    return cast("tuple[int, int, int]", tuple(int(round(o / grid.voxel_size)) % b for o in grid.origin))
 
 
 def _blocks_of(x, y, z, shape: tuple[int, int, int], b: int, phase: tuple[int, int, int]):
@@ -604,7 +604,7 @@ class _Nodes(NamedTuple):
     parent: np.ndarray  # (N,) int64 parent node, -1 for the root; parents precede children
     block_node: np.ndarray  # (B,) the node of each block; -1: a dropped component, -2: a discarded one
     cluster_of: np.ndarray | None  # (F,) the node of each layer component (-1: dropped); None after the crown
-    count: np.ndarray | None  # (N,) voxels per node; None after the crown
+    count: np.ndarray | None  # type: ignore[assignment]  # (N,) voxels per node; None after the crown
 
 
 def _place_nodes(cluster_of, cl_parent, fb, fcount, fsum, fext, seed) -> _Nodes:
