@@ -27,6 +27,7 @@ import queue
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -114,7 +115,9 @@ def sequence_rig(config: ExperimentConfig, positions: np.ndarray):
     radius = (
         rc.radius if rc.radius is not None else camera.RING_RADIUS * max(1.0, (reach + RING_REACH) / (2 * RING_REACH))
     )
-    kwargs = dict(n_cameras=rc.n_cameras, radius=radius, width=rc.width, height=rc.height, center_xy=tuple(center))
+    kwargs: dict[str, Any] = dict(
+        n_cameras=rc.n_cameras, radius=radius, width=rc.width, height=rc.height, center_xy=tuple(center)
+    )
     target = (float(center[0]), float(center[1]), camera.RING_TARGET[2])
     if rc.heights is not None:
         kwargs["heights"] = rc.heights
@@ -527,7 +530,7 @@ def _frames_on_disk(out: Path, sequence: str, frames: tuple[int, ...]) -> set[in
     table is written, else those of its chunk files."""
     if (out / "frames" / f"{sequence}.csv").is_file():
         return set(frames)
-    saved = set()
+    saved: set[int] = set()
     for path in sorted((out / "chunks" / sequence).glob("*.npz")):
         saved.update(_saved_frames(path))
     return saved & set(frames)

@@ -8,10 +8,17 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal, overload
 
 from jaxskel.errors import InputError
 
 ENV_VAR = "JAXSKEL_DATA"
+
+
+@overload
+def data_root(required: Literal[True] = ...) -> Path: ...
+@overload
+def data_root(required: bool) -> Path | None: ...
 
 
 def data_root(required: bool = True) -> Path | None:
@@ -36,9 +43,21 @@ def data_root(required: bool = True) -> Path | None:
     return None
 
 
+@overload
+def cmu_dir(required: Literal[True] = ...) -> Path: ...
+@overload
+def cmu_dir(required: bool) -> Path | None: ...
+
+
 def cmu_dir(required: bool = True) -> Path | None:
     root = data_root(required)
     return None if root is None else root / "cmu"
+
+
+@overload
+def silhouettes_dir(required: Literal[True] = ...) -> Path: ...
+@overload
+def silhouettes_dir(required: bool) -> Path | None: ...
 
 
 def silhouettes_dir(required: bool = True) -> Path | None:

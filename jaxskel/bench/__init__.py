@@ -15,6 +15,7 @@ import json
 import platform
 import time
 from pathlib import Path
+from typing import Any
 
 from jaxskel.errors import InputError
 
@@ -56,7 +57,7 @@ def main(out: Path | None = None, quick: bool = False, stages=None) -> dict:
     from jaxskel import threads
 
     # The CPUs the process may use size XLA's CPU thread pool (``jaxskel --cpus N bench``).
-    report = {
+    report: dict[str, Any] = {
         "device": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}",

@@ -49,7 +49,7 @@ def _single_and_batched(frames, carver, rounds: int) -> dict:
     single frames with a few batches, so that both see the same load on a shared machine while each
     runs in its steady state (a batch right after single frames runs with its kernels and buffers cold)."""
     batch = np.stack(frames)
-    times = {"single": [], "single_cpu": [], "batched": [], "batched_cpu": []}
+    times: dict[str, list[float]] = {"single": [], "single_cpu": [], "batched": [], "batched_cpu": []}
     for _ in range(rounds):
         for f in frames:
             wall, cpu = time.perf_counter(), time.process_time()

@@ -32,7 +32,9 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -84,7 +86,7 @@ def _interleaved_ms(calls: dict, reps: int) -> dict:
     work whose load drifts: interleaving gives every variant the same conditions)."""
     for fn in calls.values():
         jax.block_until_ready(fn())  # compile / warm up
-    times = {name: [] for name in calls}
+    times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(reps):
         for name, fn in calls.items():
             t = time.perf_counter()
@@ -123,7 +125,7 @@ def scipy_tolerances(params: fit.FitParams) -> dict:
     stricter reading of the residual test. ``gtol`` stays at SciPy's default (optimistix has no
     gradient test). ``atol`` has no SciPy counterpart; it matters only for values near zero.
     """
-    rtol = float(params.rtol)
+    rtol = float(params.rtol)  # type: ignore[arg-type]  # Real[ArrayLike, ""]: no complex at runtime
     return {"xtol": rtol, "ftol": rtol, "gtol": 1e-8}
 
 
@@ -154,7 +156,7 @@ def _scipy_peer(template, graphs, labelled, inits, n_frames: int, params: fit.Fi
         solve.evaluations[i] = (int(out.nfev), int(out.njev or 0))
         return jnp.asarray(out.x, jnp.float32), args
 
-    solve.evaluations = {}
+    solve.evaluations = {}  # type: ignore[attr-defined]  # a function attribute, read by _scipy_accuracy
     return solve
 
 
@@ -275,7 +277,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
                 "levenberg_marquardt_k5": fit.FitParams(samples_per_bone=5),
             }
         )
-    fns = {
+    fns: dict[str, Callable[..., Any]] = {
         "jaxskel": lambda i: fit.fit_skeleton(graphs[i], template, inits[i], labelled[i]),
         "init": lambda i: fit_init.init_joints_from_labels(labelled[i], template, graphs[i]),
     }

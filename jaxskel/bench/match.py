@@ -100,7 +100,7 @@ def _cmu_graphs():
 
 def _median_us_cycled(fns: dict, inputs: list, repeats: int) -> dict:
     """Median microseconds of each ``fns[k](*input)``, the functions and inputs taken in turn."""
-    times = {k: [] for k in fns}
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for fn in fns.values():
         for args in inputs:
             fn(*args)

@@ -49,7 +49,8 @@ def run(quick: bool = False) -> dict:
     estimator = pipeline.PoseEstimator(rig, template)
     for frame in silhouettes:  # compile (once per padded graph size the frames need)
         estimator(frame)
-    totals, stages, statuses = [], {s: [] for s in pipeline.STAGES}, []
+    stages: dict[str, list[float]] = {s: [] for s in pipeline.STAGES}
+    totals, statuses = [], []
     for frame in silhouettes:
         start = time.perf_counter()
         result = estimator(frame)

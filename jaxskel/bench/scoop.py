@@ -251,7 +251,7 @@ def run(quick: bool = False, source: str = "synthetic") -> dict:
     def skimage_frame(occ):
         return skeletonize(occ)
 
-    samples = {"jaxskel": [], "jaxskel_scoop": [], "kimimaro": [], "skimage": []}
+    samples: dict[str, list[float]] = {"jaxskel": [], "jaxskel_scoop": [], "kimimaro": [], "skimage": []}
     nodes, ends = [], []
     for occ in volumes:
         for fn in (jaxskel_frame, jaxskel_scoop, kimimaro_frame, skimage_frame):
