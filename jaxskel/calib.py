@@ -35,6 +35,7 @@ import re
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, Literal, cast, overload
 
 import numpy as np
 from jaxtyping import Float
@@ -131,7 +132,7 @@ def load_rig(path: str | Path) -> Rig:
         missing = [key for key in ("name", "width", "height", "K", "R", "t") if key not in entry]
         if missing:
             raise ParseError(path, f"cameras[{i}]: missing key(s) {missing}", lines.get(None))
-        fields = {}
+        fields: dict[str, Any] = {}
         for key in ("K", "R", "t", "dist"):
             try:
                 fields[key] = np.array(entry.get(key, [0.0] * 5), dtype=np.float64)
@@ -233,6 +234,12 @@ def _find(root: ET.Element, names: Sequence[str]) -> ET.Element | None:
     return None
 
 
+@overload
+def _read_node(root: ET.Element, tag: str, path: Path, text: str, required: Literal[True] = ...) -> np.ndarray: ...
+@overload
+def _read_node(root: ET.Element, tag: str, path: Path, text: str, required: bool) -> np.ndarray | None: ...
+
+
 def _read_node(root: ET.Element, tag: str, path: Path, text: str, required: bool = True) -> np.ndarray | None:
     """A FileStorage node as a float array: an ``opencv-matrix`` (rows x cols) or a list of numbers."""
     node = _find(root, (tag,))
@@ -249,7 +256,8 @@ def _read_node(root: ET.Element, tag: str, path: Path, text: str, required: bool
         raise ParseError(path, f"<{node.tag}>: expected numbers, got {raw.strip()[:60]!r}", line) from error
     if data is not None:
         try:
-            rows, cols = int(node.findtext("rows")), int(node.findtext("cols"))
+            # A missing <rows>/<cols> (None) raises the TypeError caught below.
+            rows, cols = int(node.findtext("rows")), int(node.findtext("cols"))  # type: ignore[arg-type]
         except (TypeError, ValueError) as error:
             raise ParseError(path, f"<{node.tag}>: expected integer <rows> and <cols>", line) from error
         if rows <= 0 or cols <= 0:
@@ -282,12 +290,14 @@ def _image_size_from_xml(root: ET.Element, path: Path, text: str) -> tuple[int, 
         if width is not None and height is not None:
             return _pixels(width.text), _pixels(height.text)
         if size is not None:
-            raw = ((size.find("data").text if size.find("data") is not None else size.text) or "").split()
+            data = size.find("data")
+            raw = ((data.text if data is not None else size.text) or "").split()
             if len(raw) == 2:
                 return _pixels(raw[0]), _pixels(raw[1])
             raise ValueError(f"expected two numbers, got {len(raw)}")
     except ValueError as error:
-        node = size if size is not None else (width if width is not None else height)
+        # Only a node that is there raises: one of them is not None.
+        node = cast(ET.Element, size if size is not None else (width if width is not None else height))
         raise ParseError(
             path, f"<{node.tag}>: expected an image size in pixels ({error})", _line_of(text, node.tag)
         ) from error
@@ -361,7 +371,12 @@ def _opencv_camera(path: Path, name: str, image_size, fallback_size=None) -> Cam
 
 
 # The calibration node each Camera field comes from, for the line of an error.
-_FIELD_NODES = {"K": "CameraMatrix", "R": "Rotation", "t": "Translation", "dist": "DistortionCoeffs"}
+_FIELD_NODES: dict[str | None, str] = {
+    "K": "CameraMatrix",
+    "R": "Rotation",
+    "t": "Translation",
+    "dist": "DistortionCoeffs",
+}
 
 
 def load_opencv_camera(

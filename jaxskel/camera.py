@@ -19,6 +19,7 @@ import math
 import numbers
 import weakref
 from collections.abc import Sequence
+from typing import cast
 
 import jax.numpy as jnp
 import numpy as np
@@ -293,7 +294,7 @@ def ring_order(n: int) -> tuple[int, ...]:
             key = (-min_distance, sum(g * g for g in gaps), resultant, slot)
             if best_key is None or key < best_key:
                 best, best_key = slot, key
-        order.append(best)
+        order.append(cast(int, best))  # a free slot exists while len(order) < n
     return tuple(order)
 
 

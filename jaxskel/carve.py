@@ -95,7 +95,7 @@ import collections
 import dataclasses
 import functools
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -583,7 +583,7 @@ class Carver:
 
     @property
     def n_blocks(self) -> tuple[int, int, int]:
-        return tuple(-(-s // BLOCK) for s in self.grid_shape)
+        return cast("tuple[int, int, int]", tuple(-(-s // BLOCK) for s in self.grid_shape))
 
     @property
     def _kernels(self) -> dict:
@@ -999,7 +999,11 @@ def placement_lattice(carver: Carver) -> GridSpec:
     pad = np.array([-(-carver.grid_shape[0] // 2), -(-carver.grid_shape[1] // 2), 0])
     shape = np.asarray(carver.capture.shape) * COARSE_BLOCK + 2 * pad
     origin = np.asarray(carver.capture.origin) - pad * carver.voxel_size
-    return GridSpec(shape=tuple(int(n) for n in shape), voxel_size=carver.voxel_size, origin=tuple(origin.tolist()))
+    return GridSpec(
+        shape=cast("tuple[int, int, int]", tuple(int(n) for n in shape)),
+        voxel_size=carver.voxel_size,
+        origin=tuple(origin.tolist()),
+    )
 
 
 def carve_hull_tables(

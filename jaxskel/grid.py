@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from typing import cast
 
 import numpy as np
 from jaxtyping import Float, Int
@@ -66,14 +67,14 @@ class GridSpec:
     @property
     def extent(self) -> tuple[float, float, float]:
         """Side lengths in metres."""
-        return tuple(s * self.voxel_size for s in self.shape)
+        return cast("tuple[float, float, float]", tuple(s * self.voxel_size for s in self.shape))
 
     @property
     def n_voxels(self) -> int:
         return int(np.prod(self.shape))
 
     def with_origin(self, origin) -> GridSpec:
-        return dataclasses.replace(self, origin=tuple(float(o) for o in origin))
+        return dataclasses.replace(self, origin=cast("tuple[float, float, float]", tuple(float(o) for o in origin)))
 
     def centered_at(self, center_xy, floor_z: float = 0.0) -> GridSpec:
         """The same grid placed with its xy centre at ``center_xy`` and its bottom at ``floor_z``."""
