@@ -303,6 +303,8 @@ def _amc_values(path, body: _AmcBody, bones: _BoneLines) -> np.ndarray:
                     f"bone '{p[0]}': expected finite numbers, got {' '.join(p[1:])!r}",
                     int(body.lineno[bones.rows[k]]),
                 ) from None
+        if flat is None:  # NumPy refused a token that float() reads
+            raise ParseError(path, "bone lines: expected numbers")
     return flat
 
 

@@ -20,7 +20,9 @@ import dataclasses
 import itertools
 import math
 import re
+from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 from jaxskel.errors import InputError, ParseError
 from jaxskel.mocap._text import FLOAT, floats, read_lines
@@ -175,12 +177,13 @@ class _AsfParse:
             self.section = tokens[0][1:].lower()
             self.seen_sections.add(self.section)
             return
-        handler = {
+        handlers: dict[str | None, Callable[[str, list[str], str, int], None]] = {
             "units": self.units_line,
             "root": self.root_line,
             "bonedata": self.bonedata_line,
             "hierarchy": self.hierarchy_line,
-        }.get(self.section)
+        }
+        handler = handlers.get(self.section)
         if handler is not None:  # other sections (version, documentation, unknown ones) are ignored
             handler(tokens[0].lower(), tokens, line, lineno)
 
@@ -235,7 +238,8 @@ class _AsfParse:
             self.bone_key(key, tokens, lineno)
 
     def bone_key(self, key: str, tokens: list[str], lineno: int) -> None:
-        path, bone, given = self.path, self.bone, " ".join(tokens[1:])
+        # Called inside a bone block only: self.bone is open.
+        path, bone, given = self.path, cast(dict, self.bone), " ".join(tokens[1:])
         if key == "name":
             if len(tokens) != 2:
                 raise ParseError(path, f"bone name: expected one name, got {given!r}", lineno)

@@ -138,7 +138,11 @@ class _Hierarchy:
 
     def __init__(self, tokens: _Tokens):
         self.tokens, self.path = tokens, tokens.path
-        self.names, self.parents, self.offsets, self.channels, self.end_site = [], [], [], [], []
+        self.names: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[tuple[float, ...]] = []
+        self.channels: list[tuple[str, ...]] = []
+        self.end_site: list[bool] = []
         self.joint_lines: dict[str, int] = {}
 
     def joint(self, parent: int, is_end: bool, name: str, line: int, depth: int = 0) -> None:
