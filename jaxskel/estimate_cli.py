@@ -16,6 +16,7 @@ import csv
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,7 @@ def estimate_folder(
     estimator = pipeline.PoseEstimator(rig_obj, template, options)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    records = []
+    records: list[dict[str, Any]] = []
     for name, frame in zip(frames, masks):
         result = estimator(frame)
         joints = None if result.joints is None else result.joints

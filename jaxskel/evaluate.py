@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from jaxtyping import Float
@@ -72,18 +73,18 @@ def summarize(
     ok = np.asarray(ok, dtype=bool)
     n = int(errors_mm.shape[0])
     good = errors_mm[ok]
-    block = {"frames": n, "evaluated": int(ok.sum()), "failed": int(n - ok.sum())}
+    block: dict[str, Any] = {"frames": n, "evaluated": int(ok.sum()), "failed": int(n - ok.sum())}
     if statuses is not None:
         block["status_counts"] = dict(sorted(Counter(statuses).items()))
     if grids is not None:
         block["grid_counts"] = dict(sorted(Counter(g for g in grids if g).items()))
-    limb_errors = {}
+    limb_errors: dict[str, int] = {}
     for joint in LIMB_JOINTS:
         column = errors_mm[:, JOINTS.index(joint)]
         limb_errors[joint] = int(np.sum(~ok | (column > LIMB_ERROR_MM)))
     block["limb_errors"] = limb_errors
     block["limb_error_rate"] = {j: (limb_errors[j] / n if n else 0.0) for j in LIMB_JOINTS}
-    stats = {}
+    stats: dict[str, dict[str, float | None]] = {}
     for j, joint in enumerate(JOINTS):
         column = good[:, j]
         if column.size:

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -167,7 +168,7 @@ def sweep_configs(config: ExperimentConfig) -> list[tuple[str, ExperimentConfig]
 def run_sweep(config: ExperimentConfig, out: Path, scheduler=None, workers=None, progress=True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     dump_config(config, out / "config.yaml")
-    rows = []
+    rows: list[dict[str, Any]] = []
     summary = {}
     for label, sub in sweep_configs(config):
         folder = out / _slug(f"{config.sweep.key}={label}")
@@ -176,7 +177,7 @@ def run_sweep(config: ExperimentConfig, out: Path, scheduler=None, workers=None,
         summary[label] = total
         rows.append(
             {
-                config.sweep.key: label,
+                cast(str, config.sweep.key): label,  # sweep_configs raised without a key
                 "frames": total["frames"],
                 "failed": total["failed"],
                 **{f"{j}_err_%": 100 * total["limb_error_rate"][j] for j in total["limb_error_rate"]},

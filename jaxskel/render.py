@@ -218,7 +218,7 @@ def _render_pinhole(cameras: list[Camera], parts: ConvexParts, H: int, W: int) -
             continue
         r_lo, r_hi = row[s:e].min(), row[s:e].max() + 1
         c_lo, c_hi = start[s:e].min(), end[s:e].max() + 1
-        window = np.cumsum(diff[c, r_lo:r_hi, c_lo:c_hi], axis=1, dtype=count_type)
+        window: np.ndarray = np.cumsum(diff[c, r_lo:r_hi, c_lo:c_hi], axis=1, dtype=count_type)
         out[c, r_lo:r_hi, c_lo:c_hi] = window > 0
     return out
 

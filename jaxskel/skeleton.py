@@ -49,7 +49,7 @@ PARENT: dict[str, str | None] = {
     "KneeR": "HipR",
     "FootR": "KneeR",
 }
-PARENT_INDEX: np.ndarray = np.array([-1 if PARENT[j] is None else JOINT_INDEX[PARENT[j]] for j in JOINTS])
+PARENT_INDEX: np.ndarray = np.array([-1 if p is None else JOINT_INDEX[p] for p in (PARENT[j] for j in JOINTS)])
 
 
 def _bones_parents_first() -> tuple[tuple[int, int], ...]:

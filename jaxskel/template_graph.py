@@ -184,7 +184,8 @@ def scale_from_reach(
     to the node taken for the head (traceable)."""
     farthest = jnp.max(jnp.where(mask, reach, 0.0))
     ratio = farthest / jnp.maximum(jnp.max(template.rows[0]), 1e-6)  # 1e-6: no division by zero
-    return jnp.clip(jnp.where(farthest > 0, ratio, 1.0), *bounds).astype(jnp.float32)
+    # ``bounds`` is two scalars or a (2,) array (mypy reads Float[ArrayLike, 2] as any ArrayLike, scalars too).
+    return jnp.clip(jnp.where(farthest > 0, ratio, 1.0), *bounds).astype(jnp.float32)  # type: ignore[misc]
 
 
 def scale_template(template: TemplateDescriptors, scale) -> TemplateDescriptors:
