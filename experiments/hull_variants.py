@@ -71,66 +71,80 @@ def unexplained_voxels(joints: np.ndarray, centres: np.ndarray, margin: float = 
     return int(np.count_nonzero(outside > margin))
 
 
-def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, progress: bool = True) -> dict:
-    from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
-    from jaxskel import batch, datasets, match, pipeline, render, skeleton
-    from jaxskel.config import DataConfig, ExperimentConfig
+def _hull_centres(carved) -> np.ndarray:
+    """(V, 3) the centres of the carved hull's voxels."""
+    grid = carved.grid
+    return np.asarray(grid.origin) + (np.argwhere(np.asarray(carved.occupancy)) + 0.5) * grid.voxel_size
+
+
+def _variant_graphs(staged, prune: dict) -> list:
+    """The pipeline's pruned graph, then one graph per droppable end branch of the scooped graph
+    pruned to six end nodes (none when it has fewer: nothing to choose)."""
     from jaxskel.errors import InputError
     from jaxskel.prune import drop_branch, prune_graph
 
-    cmu_dir = datasets.cmu_dir()
-    if sequences is None:
-        sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
-    options = pipeline.PipelineOptions()
-    prune = dataclasses.asdict(options.prune)
-    frames, start = [], time.perf_counter()
-    for seq in sequences:
-        config = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)))
-        skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
-        rig = batch.sequence_rig(config, positions)
-        estimator = pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel), options)
-        truth_all = skeleton.cmu_joints(positions, names)
-        for frame in range(offset, positions.shape[0], step):
-            staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
-            record = {"sequence": seq, "frame": frame, "variants": []}
-            frames.append(record)
-            if staged.padded is None:
+    six = prune_graph(staged.scooped.graph, **{**prune, "min_end_nodes": 6})
+    graphs = [staged.graph]
+    ends = [int(e) for e in six.end_nodes() if e != 0]
+    if len(ends) >= 5:  # six end nodes with the root (the head)
+        for end in ends:
+            try:
+                graphs.append(drop_branch(six, end))
+            except InputError:  # the end of the root's own branch: not a branch pruning takes
                 continue
-            grid = staged.carved.grid
-            centres = (
-                np.asarray(grid.origin) + (np.argwhere(np.asarray(staged.carved.occupancy)) + 0.5) * grid.voxel_size
-            )
-            six = prune_graph(staged.scooped.graph, **{**prune, "min_end_nodes": 6})
-            graphs = [staged.graph]
-            ends = [int(e) for e in six.end_nodes() if e != 0]
-            if len(ends) >= 5:  # six end nodes with the root (the head); fewer: nothing to choose
-                for end in ends:
-                    try:
-                        graphs.append(drop_branch(six, end))
-                    except InputError:  # the end of the root's own branch: not a branch pruning takes
-                        continue
-            for graph in graphs:
-                padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
-                labels = match.label_graph(
-                    padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill
-                )
-                placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
-                if placed is not graph:
-                    graph, padded = placed, placed.to_padded(padded.positions.shape[0])
-                right = bool(
-                    labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth_all[frame])[
-                        "joints_lr"
-                    ].all()
-                )
-                if not (labels.nodes >= 0).any():
-                    record["variants"].append({"right": right, "unexplained": None})
-                    continue
-                joints, _ = estimator._fit(graph, padded, labels, grid)
-                record["variants"].append({"right": right, "unexplained": unexplained_voxels(joints, centres)})
-        if progress:
-            print(
-                f"{seq}: {len(frames)} frames so far, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True
-            )
+    return graphs
+
+
+def _score_variant(estimator, staged, graph, truth: np.ndarray, centres: np.ndarray) -> dict:
+    """Label one variant graph and fit the skeleton to it as the pipeline does (the head at its
+    crown); whether its five end joints are right, and how many hull voxels the fit leaves
+    unexplained (None when nothing was labelled)."""
+    from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
+    from jaxskel import match, pipeline
+
+    options, grid = estimator.options, staged.carved.grid
+    padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
+    labels = match.label_graph(padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill)
+    placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
+    if placed is not graph:
+        graph, padded = placed, placed.to_padded(padded.positions.shape[0])
+    score = labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth)
+    right = bool(score["joints_lr"].all())
+    if not (labels.nodes >= 0).any():
+        return {"right": right, "unexplained": None}
+    joints, _ = estimator._fit(graph, padded, labels, grid)
+    return {"right": right, "unexplained": unexplained_voxels(joints, centres)}
+
+
+def _sequence_frames(seq: str, cmu_dir: Path, step: int, offset: int, options) -> list[dict]:
+    """Every ``step``-th frame of ``seq`` from ``offset``: its record with the scored variants
+    (none where the frame has no graph to label)."""
+    from jaxskel import batch, pipeline, render, skeleton
+    from jaxskel.config import DataConfig, ExperimentConfig
+
+    config = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)))
+    skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
+    rig = batch.sequence_rig(config, positions)
+    estimator = pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel), options)
+    truth_all = skeleton.cmu_joints(positions, names)
+    prune = dataclasses.asdict(options.prune)
+    records = []
+    for frame in range(offset, positions.shape[0], step):
+        staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
+        record = {"sequence": seq, "frame": frame, "variants": []}
+        records.append(record)
+        if staged.padded is None:
+            continue
+        centres = _hull_centres(staged.carved)
+        for graph in _variant_graphs(staged, prune):
+            record["variants"].append(_score_variant(estimator, staged, graph, truth_all[frame], centres))
+    return records
+
+
+def _choose_variants(frames: list[dict], min_gain: float) -> dict:
+    """Keep variant 0 unless another leaves at least ``min_gain`` (a share) fewer voxels unexplained;
+    marks each frame's ``chosen_right`` and counts the frames right with the pipeline's graph, the
+    chosen variant and the best variant in hindsight."""
     counts = {"frames": len(frames), "pipeline": 0, "chosen": 0, "best_in_hindsight": 0, "switched": 0}
     for record in frames:
         variants = record["variants"]
@@ -147,6 +161,26 @@ def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, 
         counts["pipeline"] += variants[0]["right"]
         counts["chosen"] += pick["right"]
         counts["best_in_hindsight"] += any(v["right"] for v in variants)
+    return counts
+
+
+def run(step: int = 20, offset: int = 0, min_gain: float = 0.3, sequences=None, progress: bool = True) -> dict:
+    """Score the variants of every ``step``-th frame and choose among them; returns the JSON-ready summary."""
+    from experiments import labelling_accuracy as labelling
+    from jaxskel import datasets, pipeline
+
+    cmu_dir = datasets.cmu_dir()
+    if sequences is None:
+        sequences = labelling.table1_sequences(cmu_dir)
+    options = pipeline.PipelineOptions()
+    frames, start = [], time.perf_counter()
+    for seq in sequences:
+        frames.extend(_sequence_frames(seq, cmu_dir, step, offset, options))
+        if progress:
+            print(
+                f"{seq}: {len(frames)} frames so far, {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True
+            )
+    counts = _choose_variants(frames, min_gain)
     return {
         "definition": {
             "step": step,

@@ -1,4 +1,4 @@
-"""End-node labelling accuracy on real scooped CMU hulls (issue 5).
+"""End-node labelling accuracy on real scooped CMU hulls.
 
 Every ``--step``-th frame (frames 0, step, 2 step, ...; ``--offset K`` starts at frame K) of each
 Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match
@@ -78,7 +78,7 @@ def _methods():
     return {
         "default": (match.MatchOptions(), {}),
         "paper": (match.PAPER_OPTIONS, {"paths": "bones"}),
-        # The defaults before they were chosen on real graphs (commit 9efa6ab), for comparison.
+        # The earlier defaults (those of commit 9efa6ab), a baseline for the current ones.
         "previous": (
             match.MatchOptions(
                 max_end_nodes=16,
@@ -115,6 +115,290 @@ def score_frame(positions, end_nodes, labelled, truth) -> dict:
     return {"joints_lr": own, "joints_any": either, "reachable": bool(np.all(reach)), "joints_reachable": reach}
 
 
+def table1_sequences(cmu_dir: Path) -> list[str]:
+    """The Table 1 sequences whose motion file is in the CMU folder ``cmu_dir``."""
+    from jaxskel import datasets
+
+    return [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
+
+
+def _pipeline_options(prune, grid_shape, fallback: bool):
+    """The pipeline's default options with the ``prune`` overrides (checked as the config checks
+    them: an unknown key or a wrong type is a ConfigError naming ``prune.KEY``) and the grids asked for."""
+    from jaxskel import pipeline
+    from jaxskel.config import build
+
+    options = pipeline.PipelineOptions()
+    params = build(pipeline.PruneParams, {**dataclasses.asdict(options.prune), **(prune or {})}, None, "prune.")
+    options = dataclasses.replace(options, prune=params)
+    if grid_shape is not None:  # one grid alone
+        options = dataclasses.replace(options, grid_shape=tuple(int(n) for n in grid_shape), fallback_grid_shape=None)
+    if not fallback:
+        options = dataclasses.replace(options, fallback_grid_shape=None)
+    return options
+
+
+@dataclasses.dataclass
+class _Sequence:
+    """One sequence's mocap, its ring rig and the estimator whose stages the frames run through."""
+
+    name: str
+    rig: object
+    positions: np.ndarray  # (F, J, 3) mocap joint positions, for rendering
+    names: list
+    truth: np.ndarray  # (F, 15, 3) ground-truth joints (skeleton.cmu_joints)
+    estimator: object  # pipeline.PoseEstimator
+    descriptors: dict  # method -> template descriptors
+
+
+def _load_sequence(seq: str, cmu_dir: Path, n_cameras: int | None, options, methods: dict) -> _Sequence:
+    """Load ``seq`` and build its rig (``n_cameras`` in the ring, default the config's), template,
+    per-method template descriptors and estimator."""
+    from jaxskel import batch, pipeline, skeleton, template_graph
+    from jaxskel.config import DataConfig, ExperimentConfig, RigConfig
+
+    rig_config = RigConfig() if n_cameras is None else RigConfig(n_cameras=n_cameras)
+    cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)), rig=rig_config)
+    skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
+    rig = batch.sequence_rig(cfg, positions)
+    template = skeleton.template_from_asf(skel)
+    descriptors = {name: template_graph.template_descriptors(template, **kw) for name, (_, kw) in methods.items()}
+    estimator = pipeline.PoseEstimator(rig, template, options)
+    return _Sequence(seq, rig, positions, names, skeleton.cmu_joints(positions, names), estimator, descriptors)
+
+
+@dataclasses.dataclass
+class _Tally:
+    """What the frames add up to across sequences, and each frame's record."""
+
+    per_sequence: dict  # sequence -> method -> _summary
+    frames: list  # the per-frame records
+    match_ms: dict  # method -> labelling times (ms)
+    interior_m: dict  # method -> {"Neck": [...], "Pelvis": [...]}: eq. 6's nodes to the mocap joints
+    scooped_reach: dict  # sequence -> Counter: frames, frames reachable before pruning, unreachable joints
+    fallback_frames: int = 0  # frames carved on the fallback grid (the first grid cut them)
+    five_ends: int = 0  # graphs with exactly five end nodes
+    nearest_end_m: list = dataclasses.field(default_factory=list)  # true end joint -> nearest end node
+
+    @classmethod
+    def empty(cls, methods: dict) -> _Tally:
+        return cls(
+            per_sequence={},
+            frames=[],
+            match_ms={name: [] for name in methods},
+            interior_m={name: {"Neck": [], "Pelvis": []} for name in methods},
+            scooped_reach={},
+        )
+
+
+def _reachable_before_pruning(staged, truth) -> np.ndarray:
+    """(5,) bool: whether the scooped graph (its root and every end node) has an end node within
+    ``TOLERANCE`` of each end joint; all False without a scooped graph."""
+    if staged.scooped is None or not staged.scooped.graph.n_nodes:
+        return np.zeros(5, bool)
+    scooped = staged.scooped.graph
+    return score_frame(scooped.positions, scooped.end_nodes(), np.full(5, -1), truth)["joints_reachable"]
+
+
+def _add_graph_quality(tally: _Tally, graph, truth) -> None:
+    """The pruned graph's own quality, before any labelling: five end nodes or not, and each true
+    end joint's distance to the nearest end node."""
+    from jaxskel import skeleton
+    from jaxskel.skeleton import END_JOINTS
+
+    ends = graph.positions[graph.end_nodes()]
+    targets = truth[[skeleton.JOINT_INDEX[j] for j in END_JOINTS]]
+    tally.five_ends += len(ends) == 5
+    if len(ends):
+        tally.nearest_end_m.extend(np.linalg.norm(ends[:, None] - targets[None], axis=-1).min(axis=0).tolist())
+
+
+def _label_and_score(staged, descriptors, opts, truth, crown_radius: float, match_ms: list):
+    """Label the pruned graph with one method (its time appended to ``match_ms``), move a head
+    labelled away from the root to its crown as the pipeline does, and score the five end labels."""
+    from jaxskel import match, pipeline
+
+    t0 = time.perf_counter()
+    labels = match.label_graph(staged.padded, descriptors, opts, root_fill=staged.scooped.root_fill)
+    match_ms.append(1000 * (time.perf_counter() - t0))
+    placed = pipeline.place_head(staged.graph, labels, staged.carved.grid, crown_radius)
+    return labels, score_frame(placed.positions, labels.end_nodes, labels.nodes[:5], truth)
+
+
+def _count_method(c: Counter, score: dict, labels, status: str) -> None:
+    """Add one labelled frame to a method's counts."""
+    from jaxskel.skeleton import END_JOINTS
+
+    c.update(frames=1, **{f"status:{status}": 1})
+    c["correct_lr"] += bool(score["joints_lr"].all())
+    c["correct_any_side"] += bool(score["joints_any"].all())
+    if score["reachable"]:
+        c["reachable"] += 1
+        c["reachable_correct_lr"] += bool(score["joints_lr"].all())
+        c["reachable_correct_any_side"] += bool(score["joints_any"].all())
+    for j, joint in enumerate(END_JOINTS):
+        c[f"wrong:{joint}"] += not bool(score["joints_lr"][j])
+        c[f"unreachable:{joint}"] += not bool(score["joints_reachable"][j])
+    c["head_switched"] += labels.hypothesis > 0
+
+
+def _add_interior_errors(interior_m: dict, graph, labels, truth) -> None:
+    """How far eq. 6's neck and pelvis nodes lie from the mocap Neck and Pelvis."""
+    from jaxskel import skeleton
+
+    for k, joint in ((5, "Neck"), (6, "Pelvis")):
+        interior_m[joint].append(
+            float(np.linalg.norm(graph.positions[labels.nodes[k]] - truth[skeleton.JOINT_INDEX[joint]]))
+        )
+
+
+def _evaluate_frame(sequence: _Sequence, frame: int, methods: dict, options, counts: dict, tally: _Tally) -> dict:
+    """Run one frame through render -> carve -> scoop -> prune, label it with every method, add it
+    to the counts and return its record."""
+    from jaxskel import pipeline, render
+    from jaxskel.skeleton import END_JOINTS
+
+    truth = sequence.truth[frame]
+    silhouettes = render.render_silhouettes(sequence.rig, sequence.positions[frame], sequence.names)
+    staged = sequence.estimator.skeletal_graph(silhouettes)
+    carve_status = pipeline.CARVE_STATUS[staged.carved.status]
+    record = {"sequence": sequence.name, "frame": frame, "carve": carve_status, "grid": list(staged.carved.grid.shape)}
+    tally.fallback_frames += tuple(staged.carved.grid.shape) != tuple(options.grid_shape)
+    raw = tally.scooped_reach[sequence.name]
+    raw["frames"] += 1
+    near = _reachable_before_pruning(staged, truth)
+    raw["reachable"] += bool(near.all())
+    raw.update({f"unreachable:{joint}": 1 for joint, ok in zip(END_JOINTS, near) if not ok})
+    record["reachable_before_pruning"] = near.tolist()
+    if staged.graph is not None:
+        _add_graph_quality(tally, staged.graph, truth)
+    if staged.padded is None:  # no graph to label: every method gets the stage's status
+        raw["reachable_either"] += bool(near.all())
+        for name in methods:
+            counts[name].update(frames=1, **{f"status:{staged.status}": 1})
+        record.update({name: {"status": staged.status} for name in methods})
+        return record
+    for name, (opts, _) in methods.items():
+        labels, score = _label_and_score(
+            staged, sequence.descriptors[name], opts, truth, options.scoop.crown_radius, tally.match_ms[name]
+        )
+        status = carve_status if carve_status != "ok" else labels.status
+        _count_method(counts[name], score, labels, status)
+        if score["joints_lr"].all():  # eq. 6's nodes, where the end nodes are right
+            _add_interior_errors(tally.interior_m[name], staged.graph, labels, truth)
+        if name == "default":  # either graph: a head the pipeline moves to its crown counts
+            raw["reachable_either"] += bool((near | score["joints_reachable"]).all())
+        record[name] = {
+            "status": status,
+            "labels": labels.nodes[:5].tolist(),
+            "reachable": score["reachable"],
+            "lr": score["joints_lr"].tolist(),
+            "any_side": score["joints_any"].tolist(),
+            "hypothesis": labels.hypothesis,
+        }
+    return record
+
+
+def _evaluate_sequence(sequence: _Sequence, frames, methods: dict, options, tally: _Tally) -> dict:
+    """Evaluate the ``frames`` of one sequence; returns each method's summary of them."""
+    counts = {name: Counter() for name in methods}
+    tally.scooped_reach[sequence.name] = Counter()
+    for frame in frames:
+        tally.frames.append(_evaluate_frame(sequence, frame, methods, options, counts, tally))
+    return {name: _summary(c) for name, c in counts.items()}
+
+
+def _definition(step: int, offset: int, n_cameras: int | None, options) -> dict:
+    """The result's ``definition``: what was evaluated, and how."""
+    from jaxskel.config import RigConfig
+
+    return {
+        "tolerance_m": TOLERANCE,
+        "step": step,
+        "grid_shape": list(options.grid_shape),
+        "offset": offset,
+        "n_cameras": RigConfig().n_cameras if n_cameras is None else n_cameras,
+        "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
+        "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
+        "prune": dataclasses.asdict(options.prune),
+        "methods": {
+            "default": "MatchOptions()",
+            "paper": "PAPER_OPTIONS, paths='bones'",
+            "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
+            "reject_ratio=0.8, reject_depth=0.15, arm_axis='hips', arm_anchor='partner', "
+            "interior_hands=True, normalize_scale=True), paths='bones'",
+        },
+    }
+
+
+def _graph_quality(tally: _Tally) -> dict:
+    """The result's ``graph_quality``: the graphs' own figures, and the bound before pruning."""
+    from jaxskel.skeleton import END_JOINTS
+
+    raw = sum(tally.scooped_reach.values(), Counter())
+    nearest = tally.nearest_end_m
+    return {
+        "five_end_nodes": tally.five_ends,
+        "frames": len(tally.frames),
+        "reachable_before_pruning": {
+            "frames": raw["reachable"],
+            "share": raw["reachable"] / raw["frames"] if raw["frames"] else float("nan"),
+            "unreachable": {j: raw[f"unreachable:{j}"] for j in END_JOINTS},
+            "either_graph": raw["reachable_either"],
+            "sequences": {
+                s: {"frames": c["frames"], "reachable": c["reachable"]} for s, c in tally.scooped_reach.items()
+            },
+        },
+        "nearest_end_node_m": {
+            "median": float(np.median(nearest)) if nearest else None,
+            "p95": float(np.percentile(nearest, 95)) if nearest else None,
+        },
+    }
+
+
+def _interior_errors(interior_m: dict) -> dict:
+    """The result's ``interior_error_m``: per method and joint, the median, 90th percentile and count."""
+    return {
+        name: {
+            j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
+            for j, e in v.items()
+            if e
+        }
+        for name, v in interior_m.items()
+    }
+
+
+def _result(tally: _Tally, methods: dict, definition: dict, start: float) -> dict:
+    """The JSON-ready summary of the tallied frames."""
+    per_seq = tally.per_sequence
+    total = {
+        name: _summary(
+            sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter())
+        )
+        for name in methods
+    }
+    return {
+        "definition": definition,
+        "sequences": per_seq,
+        "total": total,
+        "fallback_frames": tally.fallback_frames,
+        "graph_quality": _graph_quality(tally),
+        "match_ms_median": {name: float(np.median(v)) if v else None for name, v in tally.match_ms.items()},
+        "interior_error_m": _interior_errors(tally.interior_m),
+        "wall_s": time.perf_counter() - start,
+        "frames": tally.frames,
+    }
+
+
+def _print_progress(seq: str, summary: dict, seconds: float) -> None:
+    print(
+        f"{seq}: {summary['frames']} frames, all five right {summary['share_lr']:.1%} "
+        f"(any side {summary['share_any_side']:.1%}), reachable {summary['reachable']}, {seconds:.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def run(
     step: int = 100,
     sequences=None,
@@ -127,174 +411,23 @@ def run(
     n_cameras: int | None = None,
 ) -> dict:
     """Evaluate the methods on every ``step``-th frame; returns the JSON-ready summary."""
-    from jaxskel import batch, datasets, match, pipeline, render, skeleton, template_graph
-    from jaxskel.config import DataConfig, ExperimentConfig, RigConfig, build
-    from jaxskel.skeleton import END_JOINTS
+    from jaxskel import datasets
 
     cmu_dir = Path(cmu_dir) if cmu_dir else datasets.cmu_dir()
     if sequences is None:
-        sequences = [s for s in datasets.TABLE1_SEQUENCES if (cmu_dir / s.split("_")[0] / f"{s}.amc").is_file()]
-    options = pipeline.PipelineOptions()
-    # The config's own checks: an unknown key or a wrong type is a ConfigError naming ``prune.KEY``.
-    params = build(pipeline.PruneParams, {**dataclasses.asdict(options.prune), **(prune or {})}, None, "prune.")
-    prune = dataclasses.asdict(params)
-    options = dataclasses.replace(options, prune=params)
-    if grid_shape is not None:  # one grid alone
-        options = dataclasses.replace(options, grid_shape=tuple(int(n) for n in grid_shape), fallback_grid_shape=None)
-    if not fallback:
-        options = dataclasses.replace(options, fallback_grid_shape=None)
+        sequences = table1_sequences(cmu_dir)
+    options = _pipeline_options(prune, grid_shape, fallback)
     methods = _methods()
-    per_seq, frames_out = {}, []
-    match_ms = {name: [] for name in methods}
-    interior_m = {name: {"Neck": [], "Pelvis": []} for name in methods}
+    tally = _Tally.empty(methods)
     start = time.perf_counter()
-    fallback_frames = 0  # frames carved on the fallback grid (the first grid cut them)
-    five_ends, nearest_end_m = 0, []  # graphs with exactly five end nodes; true end joint -> nearest end node
-    scooped_reach = {}  # per sequence: frames, frames reachable before pruning, and per joint the frames not
     for seq in sequences:
-        rig_config = RigConfig() if n_cameras is None else RigConfig(n_cameras=n_cameras)
-        cfg = ExperimentConfig(data=DataConfig(source="cmu", cmu_dir=str(cmu_dir), sequences=(seq,)), rig=rig_config)
-        skel, positions, names = batch.load_sequence("cmu", seq, str(cmu_dir), 4.0)
-        rig = batch.sequence_rig(cfg, positions)
-        template = skeleton.template_from_asf(skel)
-        descriptors = {name: template_graph.template_descriptors(template, **kw) for name, (_, kw) in methods.items()}
-        estimator = pipeline.PoseEstimator(rig, template, options)
-        truth_all = skeleton.cmu_joints(positions, names)
-        counts = {name: Counter() for name in methods}
-        raw = scooped_reach[seq] = Counter()
+        sequence = _load_sequence(seq, cmu_dir, n_cameras, options, methods)
         t_seq = time.perf_counter()
-        for frame in range(offset, positions.shape[0], step):
-            truth = truth_all[frame]
-            staged = estimator.skeletal_graph(render.render_silhouettes(rig, positions[frame], names))
-            carve_status = pipeline.CARVE_STATUS[staged.carved.status]
-            record = {"sequence": seq, "frame": frame, "carve": carve_status, "grid": list(staged.carved.grid.shape)}
-            fallback_frames += tuple(staged.carved.grid.shape) != tuple(options.grid_shape)
-            graph, padded = staged.graph, staged.padded
-            raw["frames"] += 1
-            if staged.scooped is not None and staged.scooped.graph.n_nodes:
-                scooped = staged.scooped.graph
-                near = score_frame(scooped.positions, scooped.end_nodes(), np.full(5, -1), truth)["joints_reachable"]
-            else:
-                near = np.zeros(5, bool)
-            raw["reachable"] += bool(near.all())
-            raw.update({f"unreachable:{joint}": 1 for joint, ok in zip(END_JOINTS, near) if not ok})
-            record["reachable_before_pruning"] = near.tolist()
-            if graph is not None:  # the graph's own quality, before any labelling
-                ends = graph.positions[graph.end_nodes()]
-                targets = truth[[skeleton.JOINT_INDEX[j] for j in END_JOINTS]]
-                five_ends += len(ends) == 5
-                if len(ends):
-                    nearest_end_m.extend(np.linalg.norm(ends[:, None] - targets[None], axis=-1).min(axis=0).tolist())
-            if padded is None:
-                raw["reachable_either"] += bool(near.all())
-                status = staged.status
-                for name in methods:
-                    counts[name].update(frames=1, **{f"status:{status}": 1})
-                record.update({name: {"status": status} for name in methods})
-                frames_out.append(record)
-                continue
-            for name, (opts, _) in methods.items():
-                t0 = time.perf_counter()
-                labels = match.label_graph(padded, descriptors[name], opts, root_fill=staged.scooped.root_fill)
-                match_ms[name].append(1000 * (time.perf_counter() - t0))
-                # a head labelled away from the root goes to its crown, as in the pipeline
-                placed = pipeline.place_head(graph, labels, staged.carved.grid, options.scoop.crown_radius)
-                score = score_frame(placed.positions, labels.end_nodes, labels.nodes[:5], truth)
-                status = carve_status if carve_status != "ok" else labels.status
-                c = counts[name]
-                c.update(frames=1, **{f"status:{status}": 1})
-                c["correct_lr"] += bool(score["joints_lr"].all())
-                c["correct_any_side"] += bool(score["joints_any"].all())
-                if score["reachable"]:
-                    c["reachable"] += 1
-                    c["reachable_correct_lr"] += bool(score["joints_lr"].all())
-                    c["reachable_correct_any_side"] += bool(score["joints_any"].all())
-                for j, joint in enumerate(END_JOINTS):
-                    c[f"wrong:{joint}"] += not bool(score["joints_lr"][j])
-                    c[f"unreachable:{joint}"] += not bool(score["joints_reachable"][j])
-                c["head_switched"] += labels.hypothesis > 0
-                if score["joints_lr"].all():  # eq. 6's nodes, where the end nodes are right
-                    for k, joint in ((5, "Neck"), (6, "Pelvis")):
-                        interior_m[name][joint].append(
-                            float(np.linalg.norm(graph.positions[labels.nodes[k]] - truth[skeleton.JOINT_INDEX[joint]]))
-                        )
-                if name == "default":  # either graph: a head the pipeline moves to its crown counts
-                    raw["reachable_either"] += bool((near | score["joints_reachable"]).all())
-                record[name] = {
-                    "status": status,
-                    "labels": labels.nodes[:5].tolist(),
-                    "reachable": score["reachable"],
-                    "lr": score["joints_lr"].tolist(),
-                    "any_side": score["joints_any"].tolist(),
-                    "hypothesis": labels.hypothesis,
-                }
-            frames_out.append(record)
-        per_seq[seq] = {name: _summary(c) for name, c in counts.items()}
+        frames = range(offset, sequence.positions.shape[0], step)
+        tally.per_sequence[seq] = _evaluate_sequence(sequence, frames, methods, options, tally)
         if progress:
-            d = per_seq[seq]["default"]
-            print(
-                f"{seq}: {d['frames']} frames, all five right {d['share_lr']:.1%} (any side {d['share_any_side']:.1%}), "
-                f"reachable {d['reachable']}, {time.perf_counter() - t_seq:.0f} s",
-                file=sys.stderr,
-                flush=True,
-            )
-    raw_total = sum(scooped_reach.values(), Counter())
-    total = {
-        name: _summary(
-            sum((Counter({k: v for k, v in per_seq[s][name]["counts"].items()}) for s in per_seq), Counter())
-        )
-        for name in methods
-    }
-    return {
-        "definition": {
-            "tolerance_m": TOLERANCE,
-            "step": step,
-            "grid_shape": list(options.grid_shape),
-            "offset": offset,
-            "n_cameras": RigConfig().n_cameras if n_cameras is None else n_cameras,
-            "fallback_grid_shape": None if options.fallback_grid_shape is None else list(options.fallback_grid_shape),
-            "frames": "offset, offset + step, offset + 2 step, ... of each sequence",
-            "prune": prune,
-            "methods": {
-                "default": "MatchOptions()",
-                "paper": "PAPER_OPTIONS, paths='bones'",
-                "previous": "the defaults of commit 9efa6ab: MatchOptions(max_end_nodes=16, head_candidates=1, "
-                "reject_ratio=0.8, reject_depth=0.15, arm_axis='hips', arm_anchor='partner', "
-                "interior_hands=True, normalize_scale=True), paths='bones'",
-            },
-        },
-        "sequences": per_seq,
-        "total": total,
-        "fallback_frames": fallback_frames,
-        "graph_quality": {
-            "five_end_nodes": five_ends,
-            "frames": len(frames_out),
-            "reachable_before_pruning": {
-                "frames": raw_total["reachable"],
-                "share": raw_total["reachable"] / raw_total["frames"] if raw_total["frames"] else float("nan"),
-                "unreachable": {j: raw_total[f"unreachable:{j}"] for j in END_JOINTS},
-                "either_graph": raw_total["reachable_either"],
-                "sequences": {
-                    s: {"frames": c["frames"], "reachable": c["reachable"]} for s, c in scooped_reach.items()
-                },
-            },
-            "nearest_end_node_m": {
-                "median": float(np.median(nearest_end_m)) if nearest_end_m else None,
-                "p95": float(np.percentile(nearest_end_m, 95)) if nearest_end_m else None,
-            },
-        },
-        "match_ms_median": {name: float(np.median(v)) if v else None for name, v in match_ms.items()},
-        "interior_error_m": {
-            name: {
-                j: {"median": float(np.median(e)), "p90": float(np.percentile(e, 90)), "n": len(e)}
-                for j, e in v.items()
-                if e
-            }
-            for name, v in interior_m.items()
-        },
-        "wall_s": time.perf_counter() - start,
-        "frames": frames_out,
-    }
+            _print_progress(seq, tally.per_sequence[seq]["default"], time.perf_counter() - t_seq)
+    return _result(tally, methods, _definition(step, offset, n_cameras, options), start)
 
 
 def _summary(c: Counter) -> dict:
@@ -352,7 +485,7 @@ def _prune_overrides(items) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=int, default=100, help="evaluate every STEP-th frame (default 100)")
     parser.add_argument("--sequences", nargs="*", help="sequence names (default: the Table 1 sequences present)")
@@ -392,7 +525,11 @@ def main(argv=None) -> int:
         help="cameras in the ring rig (default: the config's 10, as in configs/table1.yaml)",
     )
     parser.add_argument("--out", type=Path, help="write the JSON summary (with per-frame records) here")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse out-of-range options before any frame is rendered."""
     if args.cameras is not None and args.cameras < 1:
         parser.error("--cameras must be at least 1")
     if args.step < 1:
@@ -401,41 +538,32 @@ def main(argv=None) -> int:
         parser.error("--offset must be at least 0")
     if args.grid is not None and min(args.grid) < 1:
         parser.error("--grid: each side must be a positive number of voxels")
-    from jaxskel.errors import ConfigError
 
-    try:
-        result = run(
-            args.step,
-            args.sequences,
-            args.cmu_dir,
-            _prune_overrides(args.prune),
-            grid_shape=args.grid,
-            offset=args.offset,
-            fallback=not args.no_fallback,
-            n_cameras=args.cameras,
-        )
-    except ConfigError as err:
-        parser.error(f"--prune: {err}")
-    for method in result["total"]:
+
+def _print_method(result: dict, method: str) -> None:
+    """One method's table, eq. 6's node errors, head switches and unreachable joints."""
+    print(
+        f"\n{method} ({result['definition']['methods'][method]}), match median "
+        f"{result['match_ms_median'][method]:.2f} ms/frame"
+    )
+    print(table(result, method))
+    inner = result["interior_error_m"][method]
+    if inner:
         print(
-            f"\n{method} ({result['definition']['methods'][method]}), match median "
-            f"{result['match_ms_median'][method]:.2f} ms/frame"
-        )
-        print(table(result, method))
-        inner = result["interior_error_m"][method]
-        if inner:
-            print(
-                "eq. 6 nodes where all five are right: "
-                + ", ".join(
-                    f"{j} median {100 * v['median']:.1f} cm (90 % {100 * v['p90']:.1f} cm)" for j, v in inner.items()
-                )
+            "eq. 6 nodes where all five are right: "
+            + ", ".join(
+                f"{j} median {100 * v['median']:.1f} cm (90 % {100 * v['p90']:.1f} cm)" for j, v in inner.items()
             )
-        total = result["total"][method]
-        print(
-            f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
-            "frames without an end node within 10 cm of: "
-            + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items())
         )
+    total = result["total"][method]
+    print(
+        f"head taken from another hypothesis than the root: {total['head_switched']} frames; "
+        "frames without an end node within 10 cm of: " + ", ".join(f"{j} {v}" for j, v in total["unreachable"].items())
+    )
+
+
+def _print_graph_quality(result: dict) -> None:
+    """The graphs' own quality, the bound before pruning, the fallback frames and the wall time."""
     quality = result["graph_quality"]
     near = quality["nearest_end_node_m"]
     if near["median"] is not None:
@@ -452,6 +580,30 @@ def main(argv=None) -> int:
         + f"; in the scooped or the pruned graph (its head at the crown): {before['either_graph']}"
     )
     print(f"frames carved on the fallback grid: {result['fallback_frames']}; wall time {result['wall_s']:.0f} s")
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    _check_args(parser, args)
+    from jaxskel.errors import ConfigError
+
+    try:
+        result = run(
+            args.step,
+            args.sequences,
+            args.cmu_dir,
+            _prune_overrides(args.prune),
+            grid_shape=args.grid,
+            offset=args.offset,
+            fallback=not args.no_fallback,
+            n_cameras=args.cameras,
+        )
+    except ConfigError as err:
+        parser.error(f"--prune: {err}")
+    for method in result["total"]:
+        _print_method(result, method)
+    _print_graph_quality(result)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")
