@@ -105,6 +105,7 @@ def _score_variant(estimator, staged, graph, truth: np.ndarray, centres: np.ndar
     options, grid = estimator.options, staged.carved.grid
     padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
     labels = match.label_graph(padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill)
+    variant = dataclasses.replace(staged, graph=graph)  # the fit's elbows look for the stubs this variant pruned
     placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
     if placed is not graph:
         graph, padded = placed, placed.to_padded(padded.positions.shape[0])
@@ -112,7 +113,7 @@ def _score_variant(estimator, staged, graph, truth: np.ndarray, centres: np.ndar
     right = bool(score["joints_lr"].all())
     if not (labels.nodes >= 0).any():
         return {"right": right, "unexplained": None}
-    joints, _ = estimator._fit(graph, padded, labels, grid)
+    joints, _ = estimator._fit(variant, graph, padded, labels)
     return {"right": right, "unexplained": unexplained_voxels(joints, centres)}
 
 
