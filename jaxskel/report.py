@@ -31,42 +31,13 @@ from pathlib import Path
 
 import yaml
 
+from jaxskel import evaluate
 from jaxskel.errors import InputError
+from jaxskel.skeleton import JOINTS, LIMB_JOINTS
 
-# The names of jaxskel.skeleton and the paper's table of jaxskel.evaluate, kept here so that a report
-# reads run folders without importing the estimator (tests check that they agree).
-JOINTS = (
-    "Head",
-    "Neck",
-    "Pelvis",
-    "ShoulderL",
-    "ShoulderR",
-    "ElbowL",
-    "ElbowR",
-    "HandL",
-    "HandR",
-    "HipL",
-    "HipR",
-    "KneeL",
-    "KneeR",
-    "FootL",
-    "FootR",
-)
-LIMBS = ("FootR", "FootL", "HandR", "HandL")
-# The paper's Table 1: frames and limb errors (FootR, FootL, HandR, HandL) per sequence; 06_04 is
-# not in the project's data. Equal to jaxskel.evaluate.PAPER_TABLE1 (a test checks it).
-PAPER_TABLE1 = {
-    "01_01": (2750, 0, 0, 51, 36),
-    "02_01": (342, 0, 0, 10, 47),
-    "02_05": (1854, 1, 0, 5, 85),
-    "03_01": (431, 0, 0, 11, 5),
-    "05_02": (1122, 8, 5, 5, 7),
-    "06_04": (395, 1, 0, 6, 10),
-    "13_17": (4839, 29, 28, 119, 48),
-    "13_18": (2999, 37, 41, 162, 129),
-    "13_29": (4591, 75, 96, 172, 90),
-    "16_11": (533, 0, 0, 0, 0),
-}
+# The paper's Table 1 rows without its "Average" (sums over all ten sequences).
+PAPER_TABLE1 = {name: row for name, row in evaluate.PAPER_TABLE1.items() if name in evaluate.PAPER_SEQUENCES}
+LIMBS = LIMB_JOINTS
 # The paper's Fig. 3 and §4.5 statements.
 PAPER_MEDIAN = "below 80"
 PAPER_JOINTS_WITHIN = {"50": "more than 50 %", "100": "more than 95 %"}

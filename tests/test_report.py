@@ -123,13 +123,6 @@ def _header(markdown: str, first: str) -> list[str]:
     raise AssertionError(f"no table headed {first!r}")
 
 
-def test_constants_match_the_package():
-    paper = {k: v for k, v in evaluate.PAPER_TABLE1.items() if k != "Average"}
-    assert report.PAPER_TABLE1 == paper
-    assert report.JOINTS == skeleton.JOINTS
-    assert report.LIMBS == skeleton.LIMB_JOINTS
-
-
 def test_table1_numbers_in_their_rows_and_the_paper_over_the_same_sequences(test_run, configs_dir):
     run = report.load_run(test_run, configs_dir)
     assert run.split == "test" and run.method == "default"
