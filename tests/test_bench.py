@@ -1,5 +1,8 @@
 """``jaxskel bench``: stage names are checked before any work; the table's rows."""
 
+import numpy as np
+import pytest
+
 from jaxskel import bench, cli
 
 
@@ -38,3 +41,13 @@ def test_table_puts_the_paper_s_figure_beside_ours():
     assert any(line.split()[:3] == ["carve", "numpy_ms", "60.000"] for line in lines)
     assert any(line.split()[:3] == ["fit", "scipy_lm.ms", "4.000"] for line in lines)
     assert not any("frames" in line or "xtol" in line for line in lines)
+
+
+@pytest.mark.slow
+def test_match_stage_times_every_part_and_its_dtw_agrees_with_numpy():
+    from jaxskel.bench import match as bench_match
+
+    result = bench_match.run(quick=True, source="synthetic")
+    for key in ("jaxskel_ms", "paper_options_ms", "stage_geodesics_and_C_us", "stage_sides_and_interior_us"):
+        assert np.isfinite(result[key]) and result[key] > 0, key
+    assert result["dtw_results_agree"]

@@ -152,15 +152,16 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
             None,
         )
 
-    geo, _, found = stage_one()
-    count = int(geo.count)
+    # head_hypotheses gives the sides stage only the geodesics it reads; D and the count are in `found`
+    sides_geo, _, found = stage_one()
+    count = int(found.count)
     costs = np.asarray(found.costs[0], np.float64)[:count]
-    matrix = np.asarray(geo.end_matrix, np.float32)
+    matrix = np.asarray(found.end_matrix, np.float32)
     assign = np.asarray(hungarian(costs, count, 0)[0], np.int32)
     c_matrix = _cost_matrix_jit
-    c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)
+    c_matrix(found.end_matrix, found.count, td.rows, "abs", param, None)
     c_us = _median_us(
-        lambda: jax.block_until_ready(c_matrix(geo.end_matrix, geo.count, td.rows, "abs", param, None)), repeats
+        lambda: jax.block_until_ready(c_matrix(found.end_matrix, found.count, td.rows, "abs", param, None)), repeats
     )
     return {
         "stage_geodesics_and_C_us": _median_us(lambda: jax.block_until_ready(stage_one()), repeats),
@@ -175,7 +176,7 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
             lambda: jax.block_until_ready(
                 interior_and_sides(
                     graph,
-                    geo,
+                    sides_geo,
                     td,
                     assign,
                     options.left_right,
@@ -188,7 +189,7 @@ def _stage_us(graph, td, options, repeats: int) -> tuple:
         ),
         "cost_matrix_us": c_us,
         "dtw_in_c_matrix_us": c_us / (options.max_end_nodes * 5),
-    }, geo
+    }, found
 
 
 def _dtw_us(geo, td, repeats: int) -> dict:
