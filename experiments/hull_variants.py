@@ -100,13 +100,13 @@ def _score_variant(estimator, staged, graph, truth: np.ndarray, centres: np.ndar
     crown); whether its five end joints are right, and how many hull voxels the fit leaves
     unexplained (None when nothing was labelled)."""
     from experiments import labelling_accuracy as labelling  # its scoring rules, within 10 cm
-    from jaxskel import match, pipeline
+    from jaxskel import match, pipeline, rules
 
     options, grid = estimator.options, staged.carved.grid
     padded = graph.to_padded(pipeline.padded_size(graph.n_nodes, options.max_nodes))
     labels = match.label_graph(padded, estimator.descriptors, options.match, root_fill=staged.scooped.root_fill)
     variant = dataclasses.replace(staged, graph=graph)  # the fit's elbows look for the stubs this variant pruned
-    placed = pipeline.place_head(graph, labels, grid, options.scoop.crown_radius)
+    placed = rules.place_head(graph, labels, grid, options.scoop.crown_radius)
     if placed is not graph:
         graph, padded = placed, placed.to_padded(padded.positions.shape[0])
     score = labelling.score_frame(graph.positions, labels.end_nodes, labels.nodes[:5], truth)

@@ -2,7 +2,7 @@
 
 Every ``--step``-th frame (frames 0, step, 2 step, ...; ``--offset K`` starts at frame K) of each
 Table 1 sequence present in the CMU folder runs through render -> carve -> scoop -> prune -> match
-(and :func:`jaxskel.pipeline.place_head`) exactly as :class:`jaxskel.pipeline.PoseEstimator`
+(and :func:`jaxskel.rules.place_head`) exactly as :class:`jaxskel.pipeline.PoseEstimator`
 chains them (the sequence's 10-camera ring rig of :func:`jaxskel.batch.sequence_rig`, the
 pipeline's default carve, scoop and prune parameters, the subject's ASF template,
 ``template_descriptors(template)``); the fit is not run. The labels are then scored against the
@@ -21,7 +21,7 @@ Definitions
   joint (HandL <-> HandR, FootL <-> FootR; the head is its own mirror): a hand labelled as the
   other hand counts as right. A frame is correct when all five are right in this sense.
 - **Reachable**: the frame's pruned graph (its head node at the crown where the method labelled
-  the head away from the root, :func:`jaxskel.pipeline.place_head`) has, for each of the five
+  the head away from the root, :func:`jaxskel.rules.place_head`) has, for each of the five
   joints, some end node within 0.10 m of it. Only these frames can be labelled correctly (the
   labelling chooses among end nodes, it cannot create one); the share of reachable frames
   measures the graph, the accuracy among them the labelling.
@@ -48,7 +48,7 @@ left/right post-processing) and ``previous`` (the defaults before they were chos
 Run: ``python experiments/labelling_accuracy.py --step 100 --out FILE.json`` (about 200 frames,
 a few minutes on two cores). ``--prune KEY=VALUE`` tries other pruning parameters (prune.prune_graph);
 ``--grid X Y Z`` another fine grid shape, carved alone (default the paper's 96 x 96 x 128 voxels of 15
-mm, and :data:`jaxskel.pipeline.FALLBACK_GRID_SHAPE` for the frames that grid cuts; ``--no-fallback``:
+mm, and :data:`jaxskel.rules.FALLBACK_GRID_SHAPE` for the frames that grid cuts; ``--no-fallback``:
 the paper's grid alone).
 """
 
@@ -216,12 +216,12 @@ def _add_graph_quality(tally: _Tally, graph, truth) -> None:
 def _label_and_score(staged, descriptors, opts, truth, crown_radius: float, match_ms: list):
     """Label the pruned graph with one method (its time appended to ``match_ms``), move a head
     labelled away from the root to its crown as the pipeline does, and score the five end labels."""
-    from jaxskel import match, pipeline
+    from jaxskel import match, rules
 
     t0 = time.perf_counter()
     labels = match.label_graph(staged.padded, descriptors, opts, root_fill=staged.scooped.root_fill)
     match_ms.append(1000 * (time.perf_counter() - t0))
-    placed = pipeline.place_head(staged.graph, labels, staged.carved.grid, crown_radius)
+    placed = rules.place_head(staged.graph, labels, staged.carved.grid, crown_radius)
     return labels, score_frame(placed.positions, labels.end_nodes, labels.nodes[:5], truth)
 
 

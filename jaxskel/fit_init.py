@@ -257,7 +257,7 @@ def _facing(lab, mask, up, lat_r, left_axis, params: InitParams):
 
 
 def _shoulder_axis(shoulder_axis, dtype):
-    """Step 2b: the shoulders' own left-right axis (the chest's, :func:`jaxskel.pipeline.chest_axis`)
+    """Step 2b: the shoulders' own left-right axis (the chest's, :func:`jaxskel.rules.chest_axis`)
     and whether it is given (non-zero): the upper body turns against the hips (a boxer's guard, a
     throw), while the legs' hinges turn with the feet's stance. Its sign comes from the torso's."""
     if shoulder_axis is None:
@@ -543,7 +543,7 @@ def init_joints_from_labels(
     - ``left_axis`` (3,), e.g. :attr:`jaxskel.match.Labels.left_axis`: the subject's left from the
       legs' hinges; when given (non-zero) the torso's left-right axis follows it instead of the
       hands' and feet's differences, which a walking stride turns.
-    - ``shoulder_axis`` (3,), e.g. :func:`jaxskel.pipeline.chest_axis`: the shoulders' left-right
+    - ``shoulder_axis`` (3,), e.g. :func:`jaxskel.rules.chest_axis`: the shoulders' left-right
       axis (either sign; the torso's decides), when given (non-zero); else the shoulders turn with
       the torso.
     - ``init_params``: :class:`InitParams` (search sizes, the hanging elbows' rule).

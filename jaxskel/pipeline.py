@@ -53,16 +53,7 @@ from jaxskel.prune import (
     PRUNE_UPPER_BODY,
     prune_graph,
 )
-from jaxskel.rules import (  # noqa: F401
-    FALLBACK_GRID_SHAPE,
-    ChestParams,
-    ElbowParams,
-    chest_axis,
-    elbows_from_stubs,
-    labels_chest_axis,
-    place_head,
-    pruned_ends,
-)
+from jaxskel.rules import FALLBACK_GRID_SHAPE, ChestParams, ElbowParams
 from jaxskel.skeleton import LABELLED_JOINTS, Template
 
 STAGES = ("carve", "scoop", "match", "fit")

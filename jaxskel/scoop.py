@@ -123,7 +123,7 @@ class ScoopParams:
             down the branch is about the neck and the crown of a head bent forward lies within
             reach. 0: the root stays at the highest voxel (the paper's seed). The pipeline moves a
             head labelled at another end node to its crown within the same radius
-            (:func:`head_crown`, :func:`jaxskel.pipeline.place_head`).
+            (:func:`head_crown`, :func:`jaxskel.rules.place_head`).
         head_probe_radius: metres (default 0.10): ``ScoopResult.root_fill`` is the share of the
             ball of this radius around the root that the hull fills, a head or not a head (see
             :attr:`jaxskel.match.MatchOptions.min_head_fill`).

@@ -53,3 +53,16 @@ def cmu_dir(data_root):
 @pytest.fixture(scope="session")
 def silhouettes_dir(data_root):
     return _require(data_root / "silhouettes")
+
+
+@pytest.fixture(scope="module")
+def walk():
+    """The estimator of the built-in walk's ring rig, with the walk (1 s) and its CMU joints."""
+    from jaxskel import builtin, mocap, pipeline, skeleton
+    from jaxskel.camera import ring_rig
+
+    skel = builtin.builtin_skeleton()
+    positions, names = mocap.forward_kinematics(skel, builtin.builtin_motion(seconds=1.0))
+    rig = ring_rig(center_xy=tuple(positions[:, 0, :2].mean(0)), target=(*positions[:, 0, :2].mean(0), 1.0))
+    estimator = pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel))
+    return estimator, rig, positions, names, skeleton.cmu_joints(positions, names)

@@ -15,10 +15,11 @@ import pytest
 from jaxtyping import TypeCheckError
 
 from jaxskel import fit, fit_common, fit_init, skeleton
+from jaxskel.bench import fit as bench_fit
 from jaxskel.calib import rodrigues
 from jaxskel.errors import InputError
 from jaxskel.graph import PaddedGraph, SkeletalGraph
-from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS, symmetric_template
+from jaxskel.skeleton import BONES, JOINT_INDEX, JOINTS, LABELLED_JOINTS
 
 # Tolerances of the fit tests.
 BONE_LENGTH_TOL = 1e-3  # m: fitted bone lengths vs the template's
@@ -43,20 +44,7 @@ WRONG_SCALE = 0.98
 PLAIN = fit.FitParams(girdle_prior_weight=0.0)
 TIGHT = fit.FitParams(girdle_prior_weight=0.0, rtol=1e-6, atol=1e-7)
 
-_ADULT_LEFT = {  # metres, z up, subject facing -y; left side is +x
-    "Head": (0.0, 0.0, 1.75),
-    "Neck": (0.0, 0.0, 1.50),
-    "Pelvis": (0.0, 0.0, 1.00),
-    "ShoulderL": (0.18, 0.0, 1.47),
-    "ElbowL": (0.22, 0.0, 1.18),
-    "HandL": (0.25, 0.0, 0.92),
-    "HipL": (0.10, 0.0, 0.95),
-    "KneeL": (0.10, 0.02, 0.52),
-    "FootL": (0.10, 0.0, 0.08),
-}
-
-
-TEMPLATE = symmetric_template(_ADULT_LEFT, name="adult")
+TEMPLATE = bench_fit.adult_template()  # the synthetic adult the fit benchmark also uses
 
 
 def random_pose(rng, template=TEMPLATE, limb_angle=1.0, torso_angle=0.15):

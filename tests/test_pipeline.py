@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxskel import batch, builtin, match, mocap, pipeline, render, skeleton, template_graph
+from jaxskel import batch, builtin, match, pipeline, render, rules, skeleton, template_graph
 from jaxskel.camera import ring_rig
 from jaxskel.cli import main
 from jaxskel.config import DataConfig, ExperimentConfig
@@ -16,15 +16,6 @@ from jaxskel.skeleton import JOINT_INDEX, JOINTS
 # The paper's limb-error radius: a hand or foot farther than this from ground truth is an error.
 LIMB_RADIUS_M = 0.10
 REAL_SCENE = "infomcv_voxel_4cam"
-
-
-@pytest.fixture(scope="module")
-def walk():
-    skel = builtin.builtin_skeleton()
-    positions, names = mocap.forward_kinematics(skel, builtin.builtin_motion(seconds=1.0))
-    rig = ring_rig(center_xy=tuple(positions[:, 0, :2].mean(0)), target=(*positions[:, 0, :2].mean(0), 1.0))
-    estimator = pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel))
-    return estimator, rig, positions, names, skeleton.cmu_joints(positions, names)
 
 
 def test_walk_frames_are_estimated_with_bone_lengths_kept(walk):
@@ -171,7 +162,7 @@ def test_jumping_jacks_frames_the_paper_grid_cuts_are_labelled_on_the_fallback_g
         assert cut.status == "outside_grid" and cut.carved.grid.shape == (96, 96, 128)
         assert cut_errors.max() > LIMB_RADIUS_M, cut_errors
         whole, errors = label_errors(default)
-        assert whole.status == "ok" and whole.carved.grid.shape == pipeline.FALLBACK_GRID_SHAPE
+        assert whole.status == "ok" and whole.carved.grid.shape == rules.FALLBACK_GRID_SHAPE
         assert np.all(errors < LIMB_RADIUS_M), (frame, errors)
 
 
@@ -181,7 +172,7 @@ def test_elbows_section_of_a_config_reaches_the_estimator(tmp_path):
     from jaxskel.config import ConfigError, load_config
 
     options = batch.pipeline_options(load_config(config))
-    assert options.elbows == pipeline.ElbowParams(tolerance=0.0)
+    assert options.elbows == rules.ElbowParams(tolerance=0.0)
     config.write_text("name: c\nelbows:\n  reach: -1\n")
     with pytest.raises((ConfigError, pipeline.InputError), match="reach"):
         batch.pipeline_options(load_config(config))
@@ -196,7 +187,7 @@ def test_chest_section_of_a_config_reaches_the_estimator(tmp_path):
     config = tmp_path / "c.yaml"
     config.write_text("name: c\nchest:\n  enabled: false\n  slab: [0.04, 0.3]\n")
     options = batch.pipeline_options(load_config(config))
-    assert options.chest == pipeline.ChestParams(enabled=False, slab=(0.04, 0.3))
+    assert options.chest == rules.ChestParams(enabled=False, slab=(0.04, 0.3))
 
 
 def test_paper_options_switch_every_addition_off():

@@ -25,7 +25,7 @@ import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
-from jaxskel import body, builtin, carve, fit, fit_init, match, mocap, pipeline, render, skeleton, template_graph
+from jaxskel import body, builtin, carve, fit, fit_init, match, mocap, pipeline, render, rules, skeleton, template_graph
 from jaxskel.camera import Rig, look_at_camera, ring_rig
 from jaxskel.graph import PaddedGraph
 from jaxskel.grid import GridSpec
@@ -391,7 +391,7 @@ def test_person_larger_than_the_paper_grid_is_carved_whole_on_the_fallback_grid(
     result = scene.estimate(("large", case), lambda: silhouettes)
     check_frame(result, scene.template)
     assert result.carve_status == "ok" and result.status == "ok"
-    assert result.grid.shape == pipeline.FALLBACK_GRID_SHAPE and result.grid.voxel_size == 0.015
+    assert result.grid.shape == rules.FALLBACK_GRID_SHAPE and result.grid.voxel_size == 0.015
     occupancy = result.occupancy
     assert not (occupancy[[0, -1]].any() or occupancy[:, [0, -1]].any() or occupancy[:, :, -1].any())
     # Both grids lie on the capture area's voxel lattice: the paper grid's voxels are the same
@@ -418,7 +418,7 @@ def test_person_larger_than_the_fallback_grid_is_outside_grid(scene):
     )
     check_frame(result, scene.template)
     assert result.status == "outside_grid" and result.carve_status == "outside_grid"
-    assert result.grid.shape == pipeline.FALLBACK_GRID_SHAPE
+    assert result.grid.shape == rules.FALLBACK_GRID_SHAPE
     assert result.occupancy[:, :, -1].any()
 
 

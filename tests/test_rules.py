@@ -6,21 +6,11 @@ import numpy as np
 import pytest
 from jaxtyping import TypeCheckError
 
-from jaxskel import builtin, carve, mocap, pipeline, render, rules, skeleton
-from jaxskel.camera import ring_rig
+from jaxskel import builtin, carve, render, rules, skeleton
 from jaxskel.errors import InputError
 from jaxskel.graph import SkeletalGraph
 from jaxskel.prune import prune_graph
 from jaxskel.skeleton import JOINT_INDEX, JOINTS
-
-
-@pytest.fixture(scope="module")
-def walk():
-    skel = builtin.builtin_skeleton()
-    positions, names = mocap.forward_kinematics(skel, builtin.builtin_motion(seconds=1.0))
-    rig = ring_rig(center_xy=tuple(positions[:, 0, :2].mean(0)), target=(*positions[:, 0, :2].mean(0), 1.0))
-    estimator = pipeline.PoseEstimator(rig, skeleton.template_from_asf(skel))
-    return estimator, rig, positions, names, skeleton.cmu_joints(positions, names)
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.5, 2.0])

@@ -313,7 +313,7 @@ def test_head_crown_finds_the_top_of_a_head_whose_top_another_node_scooped():
 
 def test_place_head_moves_only_a_head_labelled_away_from_the_root():
     from jaxskel.match import Labels
-    from jaxskel.pipeline import place_head
+    from jaxskel.rules import place_head
 
     graph, top = head_remnant()
 

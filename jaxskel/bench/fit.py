@@ -179,7 +179,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
     """Fit inputs of real frames, as the pipeline builds them (``name``, ``graph``, ``template``,
     ``init``, ``labelled``, ``mask``, ``left_axis``, ``shoulder_axis``, mocap ``truth``), for frames
     labelled ``ok``."""
-    from jaxskel import datasets, match, mocap, pipeline, skeleton, template_graph
+    from jaxskel import datasets, match, mocap, pipeline, rules, skeleton, template_graph
     from jaxskel.bench import scoop as bench_scoop
     from jaxskel.prune import prune_graph
     from jaxskel.scoop import scoop_skeleton
@@ -202,7 +202,7 @@ def cmu_frames(n_per_sequence: int = 2) -> list[dict]:
             labels = match.label_graph(padded, descriptors, options.match, root_fill=scooped.root_fill)
             if labels.status != "ok":
                 continue
-            chest = pipeline.labels_chest_axis(graph, labels, grid)
+            chest = rules.labels_chest_axis(graph, labels, grid)
             labelled, mask, init = pipeline.fit_inputs(padded, labels, template, shoulder_axis=chest)
             out.append(
                 {
